@@ -5,7 +5,7 @@ defaults:
   - pruner: ours
   - dataset: miniworld_r2r
   - env: miniworld
-  - logger: none
+  - logger: wandb
   - _self_
 
 ratio: 0.9        # fraction of visual tokens removed, in [0, 1)

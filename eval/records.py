@@ -13,10 +13,10 @@ from .metrics import aggregate
 
 
 class RunLog:
-    def __init__(self, folder: str | Path):
+    def __init__(self, folder: str | Path, name: str = "episodes.jsonl"):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
-        self.path = self.folder / "episodes.jsonl"
+        self.path = self.folder / name
         self.records = self._load()
 
     def _load(self) -> list[dict]:

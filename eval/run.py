@@ -10,7 +10,9 @@ that fails writes `failed.txt` in its folder; in a sweep the other jobs go on.
 
 from __future__ import annotations
 
+import os
 import platform
+import subprocess
 import sys
 import time
 import traceback
@@ -23,9 +25,11 @@ from omegaconf import DictConfig, OmegaConf
 if __package__ in (None, ""):  # `python eval/run.py`: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from eval import distributed  # noqa: E402
 from eval.datasets import Episode, load_episodes, r2r_files, rxr_files  # noqa: E402
+from eval.distributed import rank_and_world, shard  # noqa: E402
 from eval.envs import build_env  # noqa: E402
-from eval.metrics import episode_metrics  # noqa: E402
+from eval.metrics import aggregate, episode_metrics  # noqa: E402
 from eval.records import RunLog  # noqa: E402
 from models import BACKENDS  # noqa: E402
 from pruners import build_pruner  # noqa: E402
@@ -52,13 +56,14 @@ def load_dataset(cfg: DictConfig) -> list[Episode]:
     raise KeyError(f"dataset config {name!r} needs 'path' (and 'gt_path') or be one of r2r, rxr")
 
 
-def build_agent(cfg: DictConfig):
+def build_agent(cfg: DictConfig, device: str | None = None):
     """The backend with its pruner: from a checkpoint folder if given, else the seeded preset."""
     params = OmegaConf.to_container(cfg.pruner, resolve=True)
     pruner = build_pruner(params.pop("name"), ratio=cfg.ratio, keep=cfg.keep, seed=cfg.seed, **params)
     model = dict(OmegaConf.to_container(cfg.model, resolve=True))
     name, preset, checkpoint = model.pop("name"), model.pop("preset"), model.pop("checkpoint")
-    dtype, device = model.pop("dtype"), model.pop("device")
+    dtype, device = model.pop("dtype"), device or model.pop("device")
+    model.pop("device", None)
     if name not in BACKENDS:
         raise KeyError(f"unknown model {name!r}; valid names: {', '.join(sorted(BACKENDS))}")
     cls = BACKENDS[name]
@@ -68,19 +73,26 @@ def build_agent(cfg: DictConfig):
 
 
 def run_episode(agent, env, episode: Episode) -> dict:
-    """Roll out one episode; returns its record (ids, instruction, metrics, steps, tokens, latency)."""
+    """Roll out one episode; returns its record (ids, instruction, metrics, steps, tokens, latency).
+    Distances to the goal are geodesic where the env has `geodesic(p)`."""
     obs = env.reset(episode)
     agent.reset(episode.instruction)
-    positions, latency, kept = [env.position.copy()], [], []
+    positions, latency, kept, kept_history = [env.position.copy()], [], [], []
     while not env.done:
         start = time.perf_counter()
         action = agent.act(obs)
         latency.append((time.perf_counter() - start) * 1e3)
-        kept.append(len(agent.last_call.get("kept_current", [])) or None)
+        kept.append(len(agent.last_call.get("kept_current") or []) or None)
+        kept_history.append(len(agent.last_call.get("kept_history") or []) or None)
         obs = env.step(action)
         positions.append(env.position.copy())
     metrics = episode_metrics(
-        np.stack(positions), episode.dense_reference, episode.goal, env.stop_called, env.success_distance
+        np.stack(positions),
+        episode.dense_reference,
+        episode.goal,
+        env.stop_called,
+        env.success_distance,
+        distance_to_goal=getattr(env, "geodesic", None),
     )
     return {
         "episode_id": episode.episode_id,
@@ -90,51 +102,127 @@ def run_episode(agent, env, episode: Episode) -> dict:
         **metrics,
         "latency_ms": latency,
         "kept_current_tokens": kept,
+        "kept_history_tokens": kept_history,
+    }
+
+
+def run_info(device: str) -> dict:
+    """What a result needs to be reproduced: versions, git commit, device and attention backend."""
+    import transformers
+
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+        dirty = bool(
+            subprocess.run(
+                ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                capture_output=True,
+                text=True,
+                timeout=10,
+            ).stdout.strip()
+        )
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = "", False
+    dev = torch.device(device)
+    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else (platform.processor() or platform.machine())
+    return {
+        "versions": {
+            "torch": torch.__version__,
+            "transformers": transformers.__version__,
+            "numpy": np.__version__,
+            "python": platform.python_version(),
+        },
+        "git_commit": (commit or "unknown") + ("-dirty" if dirty else ""),
+        "device": f"{dev.type}: {name}",
+        "attention": "sdpa (eager in the layer an attention-reading pruner uses)",
     }
 
 
 def evaluate(cfg: DictConfig, out: Path) -> dict:
-    """Run (or resume) the evaluation in `out`; returns the summary."""
+    """Run (or resume) the evaluation in `out`; returns the summary. Under torchrun each rank runs its
+    shard of the episodes and rank 0 merges the records and writes the summary."""
+    rank, world = rank_and_world()
+    created = distributed.init(world)
+    try:
+        return _evaluate(cfg, Path(out), rank, world)
+    finally:
+        if created:
+            distributed.barrier()
+            torch.distributed.destroy_process_group()
+
+
+def _evaluate(cfg: DictConfig, out: Path, rank: int, world: int) -> dict:
     out.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(cfg, out / "config.yaml", resolve=True)
+    if rank == 0:
+        OmegaConf.save(cfg, out / "config.yaml", resolve=True)
     torch.manual_seed(cfg.seed)
     episodes = load_dataset(cfg.dataset)
     if cfg.limit is not None:
         episodes = episodes[: int(cfg.limit)]
-    agent = build_agent(cfg)
+    device = str(cfg.model.device)
+    if world > 1 and device == "cuda":
+        device = f"cuda:{os.environ.get('LOCAL_RANK', rank)}"
+    agent = build_agent(cfg, device)
     env_cfg = OmegaConf.to_container(cfg.env, resolve=True)
     env = build_env(env_cfg.pop("name"), **env_cfg)
-    log = RunLog(out)
-    done = log.done_ids()
-    logger = make_logger(cfg, out)
-    from tqdm import tqdm
+    log = RunLog(out) if world == 1 else RunLog(out, name=f"episodes.rank{rank}.jsonl")
+    done = log.done_ids() | (RunLog(out).done_ids() if world > 1 else set())
+    info = {"pruner": cfg.pruner.name, "ratio": cfg.ratio, "model": cfg.model.name, "dataset": cfg.dataset.name}
+    info.update(run_info(device), world_size=world)
+    logger = make_logger(cfg, out, info) if rank == 0 else None
+    try:
+        from tqdm import tqdm
 
-    bar = tqdm(episodes, desc=f"{cfg.pruner.name} r{cfg.ratio}", unit="ep")
-    for episode in bar:
-        if episode.episode_id in done:
-            continue
-        record = run_episode(agent, env, episode)
-        log.append(record)
-        sr = 100 * np.mean([r["success"] for r in log.records])
-        spl = 100 * np.mean([r["spl"] for r in log.records])
-        bar.set_postfix(SR=f"{sr:.1f}", SPL=f"{spl:.1f}")
+        bar = tqdm(shard(episodes, rank, world), desc=f"{cfg.pruner.name} r{cfg.ratio}", unit="ep", disable=rank > 0)
+        for episode in bar:
+            if episode.episode_id in done:
+                continue
+            record = run_episode(agent, env, episode)
+            log.append(record)
+            sr = 100 * np.mean([r["success"] for r in log.records])
+            spl = 100 * np.mean([r["spl"] for r in log.records])
+            bar.set_postfix(SR=f"{sr:.1f}", SPL=f"{spl:.1f}")
+            if logger is not None:
+                logger.log(_scalars(record))
+        distributed.barrier()
+        if rank > 0:
+            return {**aggregate(log.records), **info}
+        if world > 1:
+            log = distributed.merge_shards(out, [e.episode_id for e in episodes])
+        summary = log.write_summary(**info)
         if logger is not None:
-            logger.log({k: v for k, v in record.items() if isinstance(v, float)})
-    summary = log.write_summary(
-        pruner=cfg.pruner.name,
-        ratio=cfg.ratio,
-        model=cfg.model.name,
-        dataset=cfg.dataset.name,
-        versions={"torch": torch.__version__, "python": platform.python_version()},
-    )
-    if logger is not None:
-        logger.summary.update({k: v for k, v in summary.items() if isinstance(v, (int, float))})
-        logger.finish()
-    return summary
+            _log_results(logger, log.records, summary)
+        return summary
+    finally:
+        if logger is not None:
+            logger.finish()
 
 
-def make_logger(cfg: DictConfig, out: Path):
-    """A wandb run (offline by default) for `logger=wandb`, else None."""
+def _scalars(record: dict) -> dict:
+    """The numbers of an episode record (metrics, mean latency, mean kept tokens) for a logger."""
+    row = {k: float(v) for k, v in record.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    for key in ("latency_ms", "kept_current_tokens", "kept_history_tokens"):
+        values = [v for v in record.get(key) or [] if v is not None]
+        if values:
+            row[f"mean_{key}"] = float(np.mean(values))
+    return row
+
+
+def _log_results(logger, records: list[dict], summary: dict) -> None:
+    import wandb
+
+    rows = [_scalars(r) for r in records]
+    columns = ["episode_id", "instruction", *sorted({k for r in rows for k in r})]
+    table = wandb.Table(columns=columns)
+    for rec, row in zip(records, rows):
+        table.add_data(str(rec["episode_id"]), rec.get("instruction", ""), *[row.get(c) for c in columns[2:]])
+    logger.log({"episodes": table})
+    logger.summary.update({k: v for k, v in summary.items() if isinstance(v, (int, float, str))})
+
+
+def make_logger(cfg: DictConfig, out: Path, info: dict | None = None):
+    """A wandb run (offline unless WANDB_MODE says otherwise) for `logger=wandb`, else None."""
     if cfg.logger.name == "none":
         return None
     if cfg.logger.name != "wandb":
@@ -143,11 +231,11 @@ def make_logger(cfg: DictConfig, out: Path):
 
     return wandb.init(
         project=cfg.logger.project,
-        mode=cfg.logger.mode,
+        mode=os.environ.get("WANDB_MODE", cfg.logger.mode),
         dir=str(out),
         name=out.name,
-        config=OmegaConf.to_container(cfg, resolve=True),
-        reinit=True,
+        config={**OmegaConf.to_container(cfg, resolve=True), "run_info": info or {}},
+        reinit="finish_previous",
     )
 
 

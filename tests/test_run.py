@@ -5,17 +5,21 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
-from eval.run import evaluate
+from eval.run import evaluate, load_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def config(*overrides):
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose(config_name="config", overrides=["limit=3", "env=kinematic", "dataset=r2r_sample", *overrides])
+        return compose(
+            config_name="config",
+            overrides=["limit=3", "env=kinematic", "dataset=r2r_sample", "logger=none", *overrides],
+        )
 
 
 def test_every_group_option_composes():
@@ -28,12 +32,14 @@ def test_every_group_option_composes():
 def test_the_default_is_the_embedded_miniworld_benchmark():
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config")
-    assert (cfg.env.name, cfg.dataset.name, cfg.model.name, cfg.pruner.name) == (
+    assert (cfg.env.name, cfg.dataset.name, cfg.model.name, cfg.pruner.name, cfg.logger.name) == (
         "miniworld",
         "miniworld_r2r",
         "streamvln",
         "ours",
+        "wandb",
     )
+    assert cfg.logger.mode == "offline"
 
 
 def test_run_writes_records_and_resumes(tmp_path):
@@ -58,6 +64,7 @@ def test_sweep_isolates_a_failing_job(tmp_path):
         "ratio=0.9,1.0",
         "limit=1",
         "model.max_new_tokens=2",
+        "logger=none",
         f"out_dir={tmp_path}",
     ]
     subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=tmp_path, timeout=600)
@@ -79,3 +86,88 @@ def test_unknown_option_lists_the_valid_ones(tmp_path):
 def test_bad_values_fail_at_start(tmp_path, override, match):
     with pytest.raises(ValueError, match=match):
         evaluate(config(override), tmp_path)
+
+
+def test_summary_records_versions_commit_and_device(tmp_path):
+    summary = evaluate(config("limit=1", "model.max_new_tokens=2"), tmp_path)
+    assert set(summary["versions"]) == {"torch", "transformers", "numpy", "python"}
+    assert summary["device"].startswith("cpu") and summary["world_size"] == 1
+    assert len(summary["git_commit"].split("-")[0]) in (40, 7) or summary["git_commit"] == "unknown"
+    rec = json.loads((tmp_path / "episodes.jsonl").read_text())
+    assert rec["kept_current_tokens"] == [72] * rec["steps_taken"]
+
+
+def test_wandb_logger_runs_offline_and_finishes(tmp_path, monkeypatch):
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    summary = evaluate(config("limit=1", "logger=wandb", "model.max_new_tokens=2"), tmp_path)
+    import wandb
+
+    assert wandb.run is None  # finished
+    (run_dir,) = (tmp_path / "wandb").glob("offline-run-*")
+    assert (run_dir / f"run-{run_dir.name.split('-')[-1]}.wandb").is_file()
+    assert summary["episodes"] == 1
+
+
+def test_geodesic_distance_is_used_where_the_env_has_one():
+    from eval.run import run_episode
+
+    class Env:
+        success_distance, stop_called, done = 3.0, True, True
+        position = np.zeros(3)
+
+        def reset(self, episode):
+            return None
+
+        def geodesic(self, p):
+            return 10.0
+
+    class Agent:
+        def reset(self, instruction):
+            pass
+
+    ep = load_dataset(config().dataset)[0]
+    rec = run_episode(Agent(), Env(), ep)
+    assert rec["navigation_error"] == 10.0 and rec["start_goal_distance"] == 10.0 and rec["success"] == 0.0
+
+
+@pytest.mark.slow
+def test_torchrun_shards_episodes_and_rank0_merges(tmp_path):
+    single = evaluate(config("limit=5", "model.max_new_tokens=2"), tmp_path / "single")
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        str(ROOT / "eval" / "run.py"),
+        "env=kinematic",
+        "dataset=r2r_sample",
+        "logger=none",
+        "limit=5",
+        "model.max_new_tokens=2",
+        f"out_dir={tmp_path / 'multi'}",
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    (folder,) = (tmp_path / "multi").iterdir()
+    merged = [json.loads(x) for x in (folder / "episodes.jsonl").read_text().splitlines()]
+    alone = [json.loads(x) for x in (tmp_path / "single" / "episodes.jsonl").read_text().splitlines()]
+    assert not list(folder.glob("episodes.rank*.jsonl"))
+    assert [r["episode_id"] for r in merged] == [r["episode_id"] for r in alone]
+    for a, b in zip(merged, alone):
+        assert {k: v for k, v in a.items() if k != "latency_ms"} == {k: v for k, v in b.items() if k != "latency_ms"}
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["episodes"] == 5 and summary["spl"] == single["spl"]
+
+
+def test_slurm_launcher_config_composes():
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="pip install hydra-submitit-launcher")
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(
+            config_name="config",
+            overrides=["hydra/launcher=slurm", "hydra.launcher.partition=gpu", "pruner=divprune", "ratio=0.8"],
+            return_hydra_config=True,
+        )
+    launcher = cfg.hydra.launcher
+    assert launcher._target_.endswith("SlurmLauncher") and launcher.partition == "gpu"
+    assert launcher.gpus_per_node == 1 and launcher.name == "stprune_divprune_r0.8"
