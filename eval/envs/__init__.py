@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from .habitat import HabitatVLN
 from .kinematic import KinematicEnv
 from .miniworld import MiniWorldVLN
 
-ENVS = {"kinematic": KinematicEnv, "miniworld": MiniWorldVLN}
+ENVS = {"habitat": HabitatVLN, "kinematic": KinematicEnv, "miniworld": MiniWorldVLN}
 
 
 def build_env(name: str, **cfg):
