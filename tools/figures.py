@@ -1,0 +1,203 @@
+"""The paper's Figure 1 from the results tables.
+
+    python tools/figures.py outputs/multirun/<time>/table1.csv --efficiency outputs/profile/efficiency.csv
+
+(a) SPL (or `--metric`) against the pruning ratio, one line per method, the unpruned model as a
+dashed horizontal line; from `table1.csv` (tools/collect.py). (b) FPS (x) against SPL (y) at
+`--ratio` (0.9), bubble area proportional to the latency reduction in ms against the unpruned model;
+FPS and latency from the efficiency CSV of `profiling/run.py` (which must hold a `none` row and
+should be measured at the same ratio), SPL from `table1.csv`. Writes `fig1a_<metric>_vs_ratio` and
+`fig1b_fps_vs_<metric>` as PNG and PDF to `--out` (default: the folder of `table1.csv`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+from matplotlib.figure import Figure  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from collect import METRICS, REFERENCE, USABLE, display_name, method_order  # noqa: E402
+
+TABLE_COLUMNS = ("dataset", "method", "ratio", "keep", "metric", "value", "status")
+EFFICIENCY_COLUMNS = ("method", "fps", "latency_ms")
+FIGSIZE, DPI = (5.0, 3.6), 150
+
+
+def _read_csv(path: str | Path, columns: tuple[str, ...], what: str) -> list[dict]:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in columns if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"{path}: not a {what} (missing columns {missing}; expected at least {list(columns)})")
+        return list(reader)
+
+
+def read_table(path: str | Path, metric: str = "SPL", dataset: str | None = None) -> list[dict]:
+    """Usable rows of one metric and dataset of `table1.csv`, values as floats (`ratio`, `value`,
+    `partial`). `dataset` may be left out when the file holds only one."""
+    if metric not in METRICS:
+        raise ValueError(f"metric must be one of {list(METRICS)}, got {metric!r}")
+    rows = _read_csv(path, TABLE_COLUMNS, "table1.csv of tools/collect.py")
+    datasets = sorted({r["dataset"] for r in rows})
+    if dataset is None:
+        if len(datasets) > 1:
+            raise ValueError(f"{path} holds several datasets {datasets}: choose one with --dataset")
+        dataset = datasets[0] if datasets else None
+    elif dataset not in datasets:
+        raise ValueError(f"dataset {dataset!r} is not in {path}; valid datasets: {datasets}")
+    out = []
+    for r in rows:
+        if r["dataset"] == dataset and r["metric"] == metric and r["status"] in USABLE and r["value"] != "":
+            if r["keep"]:
+                print(f"warning: skipping {r['method']} keep={r['keep']} (no ratio axis position)", file=sys.stderr)
+                continue
+            out.append(
+                {
+                    "method": r["method"],
+                    "ratio": float(r["ratio"]),
+                    "value": float(r["value"]),
+                    "partial": r["status"] == "partial",
+                }
+            )
+    if not out:
+        raise ValueError(f"{path}: no complete or partial {metric} values for dataset {dataset!r}")
+    return out
+
+
+def reference_value(rows: list[dict]) -> float | None:
+    """The unpruned model's value (mean over its runs, which should agree; warns when they do not)."""
+    values = [r["value"] for r in rows if r["method"] == REFERENCE]
+    if not values:
+        return None
+    if max(values) - min(values) > 1e-9:
+        print(f"warning: the unpruned runs differ ({values}); using their mean", file=sys.stderr)
+    return sum(values) / len(values)
+
+
+def _save(fig: Figure, out: Path, stem: str) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / f"{stem}.png", out / f"{stem}.pdf"]
+    for p in paths:
+        fig.savefig(p)
+    return paths
+
+
+def figure_a(rows: list[dict], out: str | Path, metric: str = "SPL", dpi: int = DPI) -> list[Path]:
+    """Figure 1(a): `metric` against the pruning ratio per method; unpruned as a dashed line."""
+    fig = Figure(figsize=FIGSIZE, dpi=dpi, layout="constrained")
+    ax = fig.subplots()
+    methods = sorted({r["method"] for r in rows if r["method"] != REFERENCE}, key=method_order)
+    ratios = sorted({r["ratio"] for r in rows if r["method"] != REFERENCE})
+    for m in methods:
+        pts = sorted((r["ratio"], r["value"], r["partial"]) for r in rows if r["method"] == m)
+        label = display_name(m) + (" (partial)" if any(p[2] for p in pts) else "")
+        ax.plot([100 * p[0] for p in pts], [p[1] for p in pts], marker="o", label=label)
+    ref = reference_value(rows)
+    if ref is not None:
+        ax.axhline(ref, color="grey", linestyle="--", label=display_name(REFERENCE))
+    ax.set_xticks([100 * r for r in ratios], [f"{100 * r:g}%" for r in ratios])
+    ax.set_xlabel("Pruning ratio")
+    ax.set_ylabel(f"{metric} (m)" if metric == "NE" else f"{metric} (%)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    return _save(fig, Path(out), f"fig1a_{metric.lower()}_vs_ratio")
+
+
+def read_efficiency(path: str | Path) -> dict[str, dict]:
+    """`method -> {fps, latency_ms}` from profiling/run.py's efficiency CSV."""
+    rows = _read_csv(path, EFFICIENCY_COLUMNS, "efficiency CSV of profiling/run.py")
+    out = {}
+    for r in rows:
+        try:
+            out[r["method"]] = {"fps": float(r["fps"]), "latency_ms": float(r["latency_ms"])}
+        except ValueError as err:
+            raise ValueError(f"{path}: method {r['method']!r} has no numeric fps / latency_ms ({err})") from err
+    if REFERENCE not in out:
+        raise ValueError(
+            f"{path}: no {REFERENCE!r} row; the bubble size is the latency reduction against the unpruned model "
+            f"(profile with pruners=[none,...])"
+        )
+    return out
+
+
+def efficiency_ratio(path: str | Path) -> float | None:
+    """The ratio in the header of the `efficiency.md` written next to the CSV, if there is one."""
+    md = Path(path).with_name("efficiency.md")
+    match = re.search(r"\bratio=([0-9.]+)", md.read_text()) if md.exists() else None
+    return float(match[1]) if match else None
+
+
+def figure_b(
+    rows: list[dict], efficiency: dict[str, dict], out: str | Path, ratio: float = 0.9, metric: str = "SPL", dpi=DPI
+) -> list[Path]:
+    """Figure 1(b): FPS against `metric` at `ratio`; bubble area ~ latency reduction (ms) vs unpruned."""
+    if not 0 <= ratio < 1:
+        raise ValueError(f"ratio must be in [0, 1), got {ratio!r}")
+    value = {r["method"]: r["value"] for r in rows if abs(r["ratio"] - ratio) < 1e-9 and r["method"] != REFERENCE}
+    methods = sorted((m for m in efficiency if m != REFERENCE and m in value), key=method_order)
+    skipped = sorted(set(efficiency) - set(methods) - {REFERENCE})
+    if skipped:
+        print(f"warning: no {metric} at ratio {ratio:g} for {skipped}; left out of figure 1(b)", file=sys.stderr)
+    if not methods:
+        raise ValueError(f"no method has both an efficiency row and a {metric} value at ratio {ratio:g}")
+    base = efficiency[REFERENCE]["latency_ms"]
+    reduction = {m: base - efficiency[m]["latency_ms"] for m in methods}
+    largest = max([v for v in reduction.values() if v > 0], default=1.0)
+    fig = Figure(figsize=FIGSIZE, dpi=dpi, layout="constrained")
+    ax = fig.subplots()
+    for i, m in enumerate(methods):
+        x, y, red = efficiency[m]["fps"], value[m], reduction[m]
+        size = 80 + 1200 * max(red, 0.0) / largest
+        ax.scatter([x], [y], s=size, alpha=0.5, color=f"C{i}", edgecolors="black", linewidths=0.5)
+        ax.annotate(f"{display_name(m)}\n{-red:+.1f} ms", (x, y), ha="center", va="center", fontsize="x-small")
+    ref = reference_value(rows)
+    if ref is not None:
+        ax.scatter([efficiency[REFERENCE]["fps"]], [ref], marker="x", color="grey", label=display_name(REFERENCE))
+        ax.legend(fontsize="small")
+    ax.margins(0.25)
+    ax.set_xlabel("FPS")
+    ax.set_ylabel(f"{metric} (m)" if metric == "NE" else f"{metric} (%)")
+    ax.set_title(f"ratio {ratio:g}; bubble: latency reduction vs unpruned ({base:.1f} ms)", fontsize="small")
+    ax.grid(alpha=0.3)
+    return _save(fig, Path(out), f"fig1b_fps_vs_{metric.lower()}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("table", help="table1.csv written by tools/collect.py")
+    parser.add_argument("--efficiency", help="efficiency.csv written by profiling/run.py (for figure 1(b))")
+    parser.add_argument("--out", help="output folder (default: the folder of the table)")
+    parser.add_argument("--dataset", help="dataset to plot when the table holds several")
+    parser.add_argument("--metric", default="SPL", choices=list(METRICS))
+    parser.add_argument("--ratio", type=float, default=0.9, help="pruning ratio of figure 1(b), in [0, 1)")
+    parser.add_argument("--dpi", type=int, default=DPI)
+    args = parser.parse_args(argv)
+    if not 0 <= args.ratio < 1:
+        parser.error(f"--ratio must be in [0, 1), got {args.ratio}")
+    if args.dpi < 10:
+        parser.error(f"--dpi must be >= 10, got {args.dpi}")
+    out = Path(args.out) if args.out else Path(args.table).parent
+    rows = read_table(args.table, args.metric, args.dataset)
+    paths = figure_a(rows, out, args.metric, args.dpi)
+    if args.efficiency:
+        measured = efficiency_ratio(args.efficiency)
+        if measured is not None and abs(measured - args.ratio) > 1e-9:
+            print(f"warning: {args.efficiency} was measured at ratio {measured:g}, not {args.ratio:g}", file=sys.stderr)
+        paths += figure_b(rows, read_efficiency(args.efficiency), out, args.ratio, args.metric, args.dpi)
+    print("wrote " + ", ".join(map(str, paths)))
+
+
+if __name__ == "__main__":
+    main()
