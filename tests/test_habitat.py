@@ -216,12 +216,23 @@ def test_registry_is_lazy_and_lists_habitat():
         build_env("habitat-lab")
 
 
-def test_conf_env_habitat_matches_the_constructor():
-    cfg = OmegaConf.to_container(OmegaConf.load(ROOT / "conf/env/habitat.yaml"))
-    assert cfg.pop("name") == "habitat"
+def test_conf_env_habitat_matches_the_constructor_and_follows_the_model(monkeypatch):
+    from hydra import compose, initialize_config_dir
+
+    monkeypatch.delenv("LOCAL_RANK", raising=False)
+
     params = inspect.signature(HabitatVLN).parameters
-    assert set(cfg) == set(params)
-    assert all(cfg[k] == params[k].default for k in cfg)
+    for model in ("streamvln", "navila"):
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            cfg = compose(config_name="config", overrides=["env=habitat", "dataset=r2r", f"model={model}"])
+        env = OmegaConf.to_container(cfg.env, resolve=True)
+        assert env.pop("name") == "habitat" and env.pop("preset") == model
+        assert set(env) == set(params) - {"preset"}
+        assert all(env[k] == params[k].default for k in env)
+    monkeypatch.setenv("LOCAL_RANK", "3")  # torchrun: each rank renders on its own GPU
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["env=habitat"])
+    assert OmegaConf.to_container(cfg.env, resolve=True)["gpu_device_id"] == 3
 
 
 def test_bad_arguments_name_the_argument(fake):

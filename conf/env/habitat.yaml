@@ -2,7 +2,7 @@
 # Pair with dataset=r2r or dataset=rxr; see the README section "Real VLN-CE evaluation (Habitat, GPU box)".
 name: habitat
 scenes_dir: data/scene_datasets   # holds mp3d/{scan}/{scan}.glb (+ .navmesh); relative to the repository root
-preset: streamvln     # streamvln: 640x480, hfov 79 | navila: 512x512, hfov 90
+preset: ${model.name} # the evaluated model's camera: streamvln 640x480, hfov 79 | navila 512x512, hfov 90
 width: null           # null: the preset's
 height: null
 hfov: null
@@ -10,6 +10,6 @@ sensor_height: 1.25   # VLN-CE R2R / StreamVLN / NaVILA (habitat defaults); VLN-
 agent_height: 1.5     # RxR-CE challenge config: 0.88
 agent_radius: 0.1     # RxR-CE challenge config: 0.18
 allow_sliding: true   # RxR-CE challenge config: false
-gpu_device_id: 0
+gpu_device_id: ${oc.decode:${oc.env:LOCAL_RANK,0}}   # rendering GPU: torchrun's LOCAL_RANK, else 0
 max_steps: 500
 success_distance: 3.0
