@@ -1,0 +1,21 @@
+# python tools/serve.py pruner=ours ratio=0.9 serve.port=8000     (the robot deployment server)
+# The groups and top-level keys of config.yaml (model, pruner, ratio, keep, seed, ...) plus `serve`.
+defaults:
+  - config
+  - _self_
+
+serve:
+  host: 127.0.0.1       # loopback only; 0.0.0.0 exposes the server to the network
+  port: 8000
+  mode: chunk           # chunk: the rest of the model's plan per frame | step: one action per frame (eval/run.py)
+  idle_timeout_s: 300   # a session idle this long is freed
+  max_sessions: 16
+  max_steps: 500        # actions per session (VLN-CE's limit)
+  max_body_mb: 16
+  image_size: null      # [H, W] every frame must have; null: the session's first frame fixes it
+  log_level: info
+
+hydra:
+  run:
+    dir: ${out_dir}/serve
+  output_subdir: null
