@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -164,6 +165,26 @@ def test_failed_and_never_started_runs_are_missing(sweep):
     rows = collect.csv_rows(col)
     failed = [r for r in rows if r["method"] == "sparsevlm" and r["ratio"] == 0.9]
     assert [r["value"] for r in failed] == [""] * 5 and failed[0]["status"] == "failed"
+
+
+def test_resumed_after_failure_and_empty_summary(tmp_path):
+    folder = make_run(tmp_path, "ours", 0.9, [record(0, 1, 1.0, 1, 1.0, 1.0)], summary=False, failed="boom")
+    os.utime(folder / "failed.txt", (1000, 1000))
+    os.utime(folder / "episodes.jsonl", (2000, 2000))  # episodes appended after the failure: a resumed run
+    (run,) = collect.collect([folder]).runs
+    assert run.status == "partial" and run.metrics["success"] == 100.0
+    os.utime(folder / "failed.txt", (3000, 3000))
+    assert collect.collect([folder]).runs[0].status == "failed"
+    empty = make_run(tmp_path, "divprune", 0.9, [])
+    assert json.loads((empty / "summary.json").read_text()) == {
+        "episodes": 0,
+        "pruner": "divprune",
+        "ratio": 0.9,
+        "dataset": "miniworld_r2r",
+        "git_commit": "abc",
+    }
+    col = collect.collect([empty])
+    assert col.runs[0].status == "missing" and "no finished episodes" in col.warnings[0]
 
 
 def test_different_episode_sets_warn(tmp_path):

@@ -120,14 +120,18 @@ def display_name(method: str) -> str:
     return DISPLAY.get(method, method)
 
 
+def episode_files(folder: Path) -> list[Path]:
+    """`episodes.jsonl` (if present) and any rank shards `episodes.rank*.jsonl`."""
+    merged = folder / "episodes.jsonl"
+    return ([merged] if merged.exists() else []) + sorted(folder.glob("episodes.rank*.jsonl"))
+
+
 def read_episodes(folder: Path, warnings: list[str]) -> list[dict]:
     """Episode records of a run folder, read-only: `episodes.jsonl` first, then any rank shards
     (`episodes.rank*.jsonl`, an unmerged distributed run), one record per episode id. A truncated
     last line (an interrupted write) is skipped with a warning."""
     records, seen = [], set()
-    for path in [folder / "episodes.jsonl", *sorted(folder.glob("episodes.rank*.jsonl"))]:
-        if not path.exists():
-            continue
+    for path in episode_files(folder):
         lines = path.read_text(encoding="utf-8", errors="replace").split("\n")
         for i, line in enumerate(lines):
             if not line.strip():
@@ -179,7 +183,8 @@ def load_run(folder: str | Path, warnings: list[str]) -> Run:
     run.episodes = len(records)
     if records:
         run.episode_ids = frozenset(str(r["episode_id"]) for r in records)
-    failed = failed_path.exists() and (summary is None or failed_path.stat().st_mtime > summary_path.stat().st_mtime)
+    later = [f for f in (summary_path, *episode_files(folder)) if f.exists()]  # written after a failure: resumed
+    failed = failed_path.exists() and all(failed_path.stat().st_mtime >= f.stat().st_mtime for f in later)
     of = f" of {run.expected}" if run.expected else ""
     if failed:
         lines = [x for x in failed_path.read_text(errors="replace").splitlines() if x.strip()]
@@ -187,7 +192,7 @@ def load_run(folder: str | Path, warnings: list[str]) -> Run:
         run.note = f"failed after {run.episodes}{of} episodes: {lines[-1] if lines else 'no message'}"
         warnings.append(f"{run.label}: {run.note} (see {failed_path}); listed as missing")
         return run
-    if summary is not None and (not records or summary.get("episodes") == len(records)):
+    if summary is not None and summary.get("episodes") and (not records or summary["episodes"] == len(records)):
         run.status, run.metrics = "complete", summary
         run.episodes = int(summary.get("episodes", run.episodes))
         run.info = {k: summary[k] for k in ("git_commit", "device") if k in summary}
