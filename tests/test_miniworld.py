@@ -1,9 +1,21 @@
 """Embedded MiniWorld benchmark: deterministic episodes in the VLN-CE schema, geodesics, the expert."""
 
+import math
+
 import numpy as np
 import pytest
 
-from eval.envs.miniworld import Grid, generate_episodes, load_miniworld, make_house
+from eval.envs.miniworld import (
+    LANDMARKS,
+    Grid,
+    House,
+    Landmark,
+    describe_path,
+    generate_episodes,
+    load_miniworld,
+    make_house,
+    room_signs,
+)
 from eval.metrics import episode_metrics
 
 
@@ -20,7 +32,7 @@ def test_generation_is_deterministic_and_in_vlnce_schema():
         "reference_path",
         "instruction",
     } <= set(ep)
-    assert ep["scene_id"] == "miniworld/house_1000000" and ep["instruction"]["instruction_text"].startswith("Walk out")
+    assert ep["scene_id"] == "miniworld/house_1000000" and ep["instruction"]["instruction_text"].endswith(".")
     assert generate_episodes("train", 1)[0]["scene_id"] == "miniworld/house_0"
     with pytest.raises(ValueError, match="split"):
         generate_episodes("test", 1)
@@ -30,7 +42,7 @@ def test_geodesic_is_at_least_euclidean():
     house = make_house(7)
     grid = Grid(house)
     lm = house.landmarks[-1]
-    gx, gz = grid.nearest_free(lm[2], lm[3])
+    gx, gz = grid.nearest_free(lm.x, lm.z)
     field = grid.distance_field(gx, gz)
     x0, x1, z0, z1 = house.rooms[0]
     sx, sz = grid.nearest_free((x0 + x1) / 2, 0.0)
@@ -43,7 +55,7 @@ def test_expert_reaches_the_goal_in_miniworld():
 
     try:
         env = MiniWorldVLN(image_size=32)
-        episodes = load_miniworld("val_unseen", 6)
+        episodes = load_miniworld("val_unseen", 4) + load_miniworld("val_unseen", 3, "rxr")
         env.reset(episodes[0])
     except Exception as err:  # no EGL / miniworld on this machine
         pytest.skip(f"MiniWorld cannot render here: {err}")
@@ -57,4 +69,98 @@ def test_expert_reaches_the_goal_in_miniworld():
             pos.append(env.position)
         m = episode_metrics(np.stack(pos), e.dense_reference, e.goal, env.stop_called, distance_to_goal=env.geodesic)
         wins.append(m["success"])
-    assert np.mean(wins) == 1.0  # 96 of 96 episodes of all splits and styles when checked by hand
+    assert np.mean(wins) == 1.0  # 96 of 96 episodes (3 splits x 2 styles x 16) when checked by hand
+
+
+def test_houses_have_3_to_6_connected_rooms_and_two_distinct_landmarks_each():
+    counts = set()
+    for seed in range(60):
+        house = make_house(seed)
+        n = len(house.rooms)
+        counts.add(n)
+        assert 3 <= n <= 6 and len(house.doors) == n - 1 and 6 <= len(house.landmarks) <= 2 * n
+        assert len({lm.words for lm in house.landmarks}) == len(house.landmarks)
+        assert len(set(house.walls)) == n and len(set(house.floors)) == n
+        assert Grid(house, 0.55).connected()
+        for a, b, axis, c in house.doors:  # the doorway lies inside both rooms' shared wall
+            lo, hi = (2, 3) if axis == "x" else (0, 1)
+            assert (
+                max(house.rooms[a][lo], house.rooms[b][lo]) + 0.75
+                <= c
+                <= min(house.rooms[a][hi], house.rooms[b][hi]) - 0.75
+            )
+        for lm in house.landmarks:
+            x0, x1, z0, z1 = house.rooms[lm.room]
+            assert x0 + lm.radius <= lm.x <= x1 - lm.radius and z0 + lm.radius <= lm.z <= z1 - lm.radius
+    assert counts == {3, 4, 5, 6}
+
+
+def test_r2r_and_rxr_episodes_have_their_lengths_waypoints_and_instruction_sizes():
+    r2r, rxr = generate_episodes("val_unseen", 12, "r2r"), generate_episodes("val_unseen", 12, "rxr")
+    d2 = np.array([e["info"]["geodesic_distance"] for e in r2r])
+    dx = np.array([e["info"]["geodesic_distance"] for e in rxr])
+    assert np.all((d2 >= 6.0) & (d2 <= 12.0)) and 8.0 <= d2.mean() <= 10.5 and dx.mean() > 12.0
+    assert all(5 <= len(e["reference_path"]) <= 7 for e in r2r)
+    w2 = np.mean([len(e["instruction"]["instruction_text"].split()) for e in r2r])
+    wx = np.mean([len(e["instruction"]["instruction_text"].split()) for e in rxr])
+    assert 20 <= w2 <= 35 and wx > 3 * w2
+    for e in r2r + rxr:  # the reference starts at the start and ends at the goal's side
+        ref = np.array(e["reference_path"])
+        assert np.allclose(ref[0], e["start_position"]) and np.allclose(ref[-1], e["gt"]["locations"][-1])
+        assert np.linalg.norm(ref[-1] - np.array(e["goals"][0]["position"])) < 1.2  # the expert stops within 1 m (grid)
+
+
+def two_rooms():
+    lms = [
+        Landmark("barrel", None, 2.0, 0.6, 0, 0.0),
+        Landmark("box", "red", 7.0, 3.2, 1, 0.0),
+        Landmark("cone", None, 8.0, 0.5, 1, 0.0),
+    ]
+    return House([(0.0, 4.0, 0.0, 4.0), (4.2, 9.2, 0.0, 4.0)], ["kitchen", "office"], [(0, 1, "x", 2.0)], lms,
+                 ["brick_wall", "drywall"], ["wood", "asphalt"])  # fmt: skip
+
+
+def test_describe_path_names_rooms_turns_passed_landmarks_and_goal():
+    house = two_rooms()
+    path = np.array([[1.0 + 0.25 * i, 0.0, 2.0] for i in range(21)] + [[6.0, 0.0, 2.0 + 0.25 * i] for i in range(1, 5)])
+    goal = house.landmarks[1]
+    rng = np.random.default_rng(0)
+    text = describe_path(house, path, heading=math.pi / 2, goal=goal, style="r2r", rng=rng)
+    verb = ["walk out of", "exit", "leave"][int(np.random.default_rng(0).integers(3))]
+    # facing north (heading pi/2), walking east: a right turn; the barrel (z 0.6, north) is on the left
+    assert text == f"Turn right and {verb} the kitchen past the barrel. Enter the office and stop next to the red box."
+    long = describe_path(house, path, heading=0.0, goal=goal, style="rxr", rng=rng)
+    assert long.startswith("You are standing in the kitchen, the room with brick walls and a wooden floor.")
+    assert "Walk straight ahead about 3 metres to the doorway, passing the barrel on your left." in long
+    assert "you will see the red box, not far from the traffic cone" in long and long.endswith("That is your goal.")
+
+
+def test_signs_avoid_doorways():
+    house = two_rooms()
+    signs = room_signs(house)
+    assert [t for _, _, t in signs] == ["KITCHEN", "OFFICE"]
+    assert signs[0][0] == [2.0, 1.9, 0.0] and signs[0][1] == -math.pi / 2  # north wall, facing south (+z)
+    blocked = House(house.rooms, house.names, [(0, 1, "x", 2.0)], [], house.walls, house.floors)
+    assert all(abs(pos[0] - 4.0) > 1e-6 or abs(pos[2] - 2.0) > 1.25 for pos, _, _ in room_signs(blocked))
+
+
+def test_landmark_radii_match_the_miniworld_entities():
+    from eval.envs.miniworld import _miniworld
+
+    try:
+        mw, entity = _miniworld()
+
+        class World(mw.MiniWorldEnv):
+            def _gen_world(self):
+                self.add_rect_room(0, 4, 0, 4)
+                self.place_agent()
+
+        World(obs_width=16, obs_height=16).reset(seed=0)
+    except Exception as err:  # no EGL / miniworld on this machine
+        pytest.skip(f"MiniWorld cannot render here: {err}")
+    for kind, (size, radius, _) in LANDMARKS.items():
+        if kind in ("box", "ball", "key"):
+            ent = {"box": entity.Box, "ball": entity.Ball, "key": entity.Key}[kind](color="red")
+        else:
+            ent = entity.MeshEnt(mesh_name=kind, height=size)
+        assert abs(ent.radius - radius) < 0.01, kind

@@ -1,7 +1,9 @@
-"""Embedded VLN benchmark in MiniWorld (CPU, headless EGL): procedural houses of 3-4 rooms in a row
-joined by 1.5 m doorways, coloured box / ball landmarks, VLN-CE actions (0.25 m forward, 15 degree
-turns, no drift, walls block), geodesic distance from an occupancy grid (Dijkstra), an expert that
-follows it, and episodes in the VLN-CE schema with instructions generated from the expert path."""
+"""Embedded VLN benchmark in MiniWorld (CPU, headless EGL): procedural houses of 3-6 rooms on a 2 x 3
+plan joined by 1.5 m doorways, textured walls and floors, 6-12 landmarks (coloured boxes, balls and
+keys and mesh objects: office chair, desk, barrel, rubber duck, potted tree, traffic cone, first-aid
+kit), room-name signs, VLN-CE actions (0.25 m forward, 15 degree turns, no drift, walls block),
+geodesic distance from an occupancy grid (Dijkstra), an expert that follows it, and episodes in the
+VLN-CE schema with R2R- or RxR-style instructions generated from the expert path."""
 
 from __future__ import annotations
 
@@ -16,10 +18,29 @@ from .base import FORWARD_M, TURN_DEG, VLNEnv, yaw_of
 
 CELL = 0.1
 AGENT_RADIUS, EXPERT_CLEARANCE = 0.4, 0.15  # the expert keeps this much more room than it needs
-ROOM_NAMES = ["kitchen", "bedroom", "living room", "hallway", "office", "bathroom", "dining room"]
+ROOM_NAMES = ["kitchen", "bedroom", "living room", "hallway", "office", "bathroom", "dining room", "study"]
+WALLS = {"brick_wall": "brick", "drywall": "white", "stucco": "stucco", "wood_planks": "wooden",
+         "concrete": "concrete", "cinder_blocks": "cinder-block", "marble": "marble"}  # fmt: skip
+FLOORS = {"wood": "wooden", "floor_tiles_bw": "checkered", "asphalt": "dark", "concrete_tiles": "tiled",
+          "cardboard": "brown", "marble": "marble"}  # fmt: skip
 COLORS = ["red", "green", "blue", "purple", "yellow", "grey"]
-KINDS = ["box", "ball"]
+# kind -> (miniworld size or height, footprint radius in m (measured from the entities), words)
+LANDMARKS = {
+    "box": (0.8, 0.57, "box"),
+    "ball": (0.6, 0.43, "ball"),
+    "key": (0.35, 0.43, "key"),
+    "office_chair": (1.0, 0.43, "office chair"),
+    "office_desk": (0.9, 0.53, "desk"),
+    "barrel": (1.0, 0.49, "barrel"),
+    "duckie": (0.6, 0.41, "rubber duck"),
+    "tree": (1.2, 0.79, "potted tree"),
+    "cone": (0.6, 0.27, "traffic cone"),
+    "medkit": (0.4, 0.26, "first-aid kit"),
+}
+COLOURED = ("box", "ball", "key")
+SIZES = np.arange(4.0, 6.5, 0.5)
 GAP, DOOR = 0.2, 1.5
+PLAN = (2, 3)  # rows (z) x columns (x) of room slots
 
 
 def _miniworld():
@@ -38,32 +59,124 @@ def _miniworld():
     return mw, entity
 
 
+@dataclass(frozen=True)
+class Landmark:
+    kind: str
+    color: str | None
+    x: float
+    z: float
+    room: int
+    dir: float
+
+    @property
+    def radius(self) -> float:
+        return LANDMARKS[self.kind][1]
+
+    @property
+    def words(self) -> str:
+        noun = LANDMARKS[self.kind][2]
+        return f"{self.color} {noun}" if self.color else noun
+
+
 @dataclass
 class House:
-    """rooms: (min_x, max_x, min_z, max_z); landmarks: (kind, color, x, z, room index)."""
+    """rooms: (min_x, max_x, min_z, max_z); doors: (room a, room b, axis, centre) with `axis` "x" when
+    b is east of a (the door spans z = centre +- DOOR / 2 on a's east wall) and "z" when b is south of a
+    (x = centre +- DOOR / 2); walls / floors: MiniWorld texture names per room."""
 
     rooms: list[tuple[float, float, float, float]]
     names: list[str]
-    landmarks: list[tuple[str, str, float, float, int]]
+    doors: list[tuple[int, int, str, float]]
+    landmarks: list[Landmark]
+    walls: list[str]
+    floors: list[str]
+
+    def room_at(self, x: float, z: float) -> int | None:
+        for i, (x0, x1, z0, z1) in enumerate(self.rooms):
+            if x0 <= x <= x1 and z0 <= z <= z1:
+                return i
+        return None
+
+
+def _plan(rng: np.random.Generator, n: int) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """`n` connected slots of the plan grown from a random one, and the tree edges (parent, child)."""
+    rows, cols = PLAN
+    cells = [(int(rng.integers(rows)), int(rng.integers(cols)))]
+    edges = []
+    while len(cells) < n:
+        frontier = sorted(
+            {(r + dr, c + dc) for r, c in cells for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0))
+             if 0 <= r + dr < rows and 0 <= c + dc < cols} - set(cells)
+        )  # fmt: skip
+        nxt = frontier[int(rng.integers(len(frontier)))]
+        near = [i for i, (r, c) in enumerate(cells) if abs(r - nxt[0]) + abs(c - nxt[1]) == 1]
+        edges.append((near[int(rng.integers(len(near)))], len(cells)))
+        cells.append(nxt)
+    return cells, edges
+
+
+def _place_landmarks(rng, rooms, doors, n_rooms) -> list[Landmark]:
+    """Two landmarks per room against its walls, clear of the doorways and of each other, all distinct."""
+    pool = [(k, str(c)) for k in COLOURED for c in rng.permutation(COLORS)[:3]]
+    pool += [(k, None) for k in LANDMARKS if k not in COLOURED]
+    picks = [pool[i] for i in rng.permutation(len(pool))]
+    door_points = []
+    for a, b, axis, c in doors:
+        wall = rooms[a][1] if axis == "x" else rooms[a][3]
+        door_points.append((wall, c) if axis == "x" else (c, wall))
+    out: list[Landmark] = []
+    for room in range(n_rooms):
+        x0, x1, z0, z1 = rooms[room]
+        placed = 0
+        for pick in list(picks):
+            kind, color = pick
+            r = LANDMARKS[kind][1]
+            for _ in range(30):
+                side = int(rng.integers(4))
+                t = float(rng.uniform(0.2, 0.8))
+                x = x0 + r + 0.15 if side == 0 else x1 - r - 0.15 if side == 1 else x0 + t * (x1 - x0)
+                z = z0 + r + 0.15 if side == 2 else z1 - r - 0.15 if side == 3 else z0 + t * (z1 - z0)
+                if all(math.hypot(x - dx, z - dz) > r + 1.6 for dx, dz in door_points) and all(
+                    math.hypot(x - o.x, z - o.z) > r + o.radius + 1.3 for o in out
+                ):
+                    out.append(
+                        Landmark(kind, color, round(x, 3), round(z, 3), room, float(rng.uniform(0, 2 * math.pi)))
+                    )
+                    picks.remove(pick)
+                    placed += 1
+                    break
+            if placed == 2:
+                break
+    return out
 
 
 def make_house(seed: int) -> House:
-    """A deterministic house: 3-4 rooms along +x, each 4-6 m, two landmarks per room."""
+    """A deterministic house: 3-6 rooms of 4-6 m on a 2 x 3 plan, a spanning tree of doorways, distinct
+    wall and floor textures, two landmarks per room; every room reachable with the expert's clearance."""
     rng = np.random.default_rng(seed)
-    n = int(rng.integers(3, 5))
-    rooms, x = [], 0.0
-    for _ in range(n):
-        w, d = float(rng.choice(np.arange(4.0, 6.5, 0.5))), float(rng.choice(np.arange(4.0, 6.5, 0.5)))
-        rooms.append((x, x + w, -d / 2, d / 2))
-        x += w + GAP
+    n = int(rng.integers(3, 7))
+    widths, depths = rng.choice(SIZES, PLAN[1]), rng.choice(SIZES, PLAN[0])
+    xs = np.concatenate([[0.0], np.cumsum(widths + GAP)])
+    zs = np.concatenate([[0.0], np.cumsum(depths + GAP)])
+    cells, edges = _plan(rng, n)
+    rooms = [(float(xs[c]), float(xs[c] + widths[c]), float(zs[r]), float(zs[r] + depths[r])) for r, c in cells]
+    doors = []
+    for i, j in edges:
+        (ri, ci), (rj, cj) = cells[i], cells[j]
+        a, b = (i, j) if (ri, ci) < (rj, cj) else (j, i)
+        x0, x1, z0, z1 = rooms[a]
+        if ri == rj:
+            doors.append((a, b, "x", round(float(rng.uniform(z0 + 1.0, z1 - 1.0)), 2)))
+        else:
+            doors.append((a, b, "z", round(float(rng.uniform(x0 + 1.0, x1 - 1.0)), 2)))
     names = [str(s) for s in rng.permutation(ROOM_NAMES)[:n]]
-    landmarks = []
-    for i, (x0, x1, z0, z1) in enumerate(rooms):
-        for side in (-1, 1):  # one landmark near each long wall, away from the doorways
-            lx = float(rng.uniform(x0 + 1.2, x1 - 1.2))
-            lz = float(side * rng.uniform(abs(z1) - 0.6, abs(z1) - 0.5))
-            landmarks.append((str(rng.choice(KINDS)), str(rng.choice(COLORS)), lx, lz, i))
-    return House(rooms, names, landmarks)
+    walls = [str(s) for s in rng.permutation(list(WALLS))[:n]]
+    floors = [str(s) for s in rng.permutation(list(FLOORS))[:n]]
+    for _ in range(20):
+        house = House(rooms, names, doors, _place_landmarks(rng, rooms, doors, n), walls, floors)
+        if Grid(house, AGENT_RADIUS + EXPERT_CLEARANCE).connected():
+            return house
+    raise RuntimeError(f"house seed {seed}: no landmark placement keeps every room reachable")
 
 
 class Grid:
@@ -81,16 +194,38 @@ class Grid:
         m = agent_radius
         for x0, x1, z0, z1 in house.rooms:
             free |= (cx >= x0 + m) & (cx <= x1 - m) & (cz >= z0 + m) & (cz <= z1 - m)
-        for (_, a1, _, _), (b0, _, _, _) in zip(house.rooms, house.rooms[1:]):  # doorways
-            free |= (cx >= a1 - m - CELL) & (cx <= b0 + m + CELL) & (np.abs(cz) <= DOOR / 2 - m)
-        for kind, _, lx, lz, _ in house.landmarks:
-            r = (0.4 if kind == "box" else 0.3) * 1.42 + m
-            free &= (cx - lx) ** 2 + (cz - lz) ** 2 > r**2
-        self.free = free
+        for a, b, axis, c in house.doors:
+            if axis == "x":
+                free |= (
+                    (cx >= house.rooms[a][1] - m - CELL)
+                    & (cx <= house.rooms[b][0] + m + CELL)
+                    & (np.abs(cz - c) <= DOOR / 2 - m)
+                )
+            else:
+                free |= (
+                    (cz >= house.rooms[a][3] - m - CELL)
+                    & (cz <= house.rooms[b][2] + m + CELL)
+                    & (np.abs(cx - c) <= DOOR / 2 - m)
+                )
+        for lm in house.landmarks:
+            free &= (cx - lm.x) ** 2 + (cz - lm.z) ** 2 > (lm.radius + m) ** 2
+        from scipy.ndimage import label
+
+        labels, count = label(free, structure=np.ones((3, 3), dtype=bool))
+        sizes = np.bincount(labels.ravel(), minlength=count + 1)
+        sizes[0] = 0
+        self.house, self.free = house, free
+        self.reachable = labels == int(np.argmax(sizes))  # the largest 8-connected free region
+
+    def connected(self) -> bool:
+        """Whether the largest free region reaches into every room."""
+        i, j = np.nonzero(self.reachable)
+        x, z = self.x0 + CELL * i, self.z0 + CELL * j
+        return all(np.any((x > x0) & (x < x1) & (z > z0) & (z < z1)) for x0, x1, z0, z1 in self.house.rooms)
 
     def nearest_free(self, x: float, z: float) -> tuple[float, float]:
-        """The centre of the free cell nearest to (x, z)."""
-        i, j = np.nonzero(self.free)
+        """The centre of the reachable free cell nearest to (x, z)."""
+        i, j = np.nonzero(self.reachable)
         k = int(np.argmin((self.x0 + CELL * i - x) ** 2 + (self.z0 + CELL * j - z) ** 2))
         return self.x0 + CELL * i[k], self.z0 + CELL * j[k]
 
@@ -122,6 +257,27 @@ class Grid:
         return dijkstra(graph, indices=int(idx[gi, gj])).reshape(nx, nz)
 
 
+def room_signs(house: House) -> list[tuple[list[float], float, str]]:
+    """A name sign per room, 1.9 m up on the first wall (north, south, west, east) whose middle metre
+    is clear of doorways: (position on the wall, facing into the room, upper-case text)."""
+    out = []
+    for i, (x0, x1, z0, z1) in enumerate(house.rooms):
+        mx, mz = (x0 + x1) / 2, (z0 + z1) / 2
+        walls = [([mx, 1.9, z0], -math.pi / 2, "z", z0, mx), ([mx, 1.9, z1], math.pi / 2, "z", z1, mx),
+                 ([x0, 1.9, mz], 0.0, "x", x0, mz), ([x1, 1.9, mz], math.pi, "x", x1, mz)]  # fmt: skip
+        for pos, facing, axis, wall, mid in walls:
+            blocked = False
+            for a, b, door_axis, c in house.doors:
+                if door_axis != axis or i not in (a, b):
+                    continue
+                on = house.rooms[a][1 if axis == "x" else 3], house.rooms[b][0 if axis == "x" else 2]
+                blocked |= min(abs(wall - on[0]), abs(wall - on[1])) < 1e-6 and abs(c - mid) < DOOR / 2 + 0.5
+            if not blocked:
+                out.append((pos, facing, house.names[i].upper()))
+                break
+    return out
+
+
 def _yaw_to_quaternion(dir_rad: float) -> list[float]:
     """MiniWorld heading (looking along (cos d, 0, -sin d)) -> habitat [x, y, z, w] yaw quaternion
     (habitat looks along -z at yaw 0, so yaw = d - pi / 2)."""
@@ -135,22 +291,35 @@ class MiniWorldVLN(VLNEnv):
     world = None
     seed = None
 
+    def __init__(self, *args, signs: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.signs = signs
+
     def _build(self, seed: int) -> None:
         mw, entity = _miniworld()
-        house = make_house(seed)
+        house, signs = make_house(seed), self.signs
 
         class _World(mw.MiniWorldEnv):
             def _gen_world(inner):
                 rooms = [
-                    inner.add_rect_room(x0, x1, z0, z1, wall_tex="brick_wall", floor_tex="asphalt")
-                    for x0, x1, z0, z1 in house.rooms
+                    inner.add_rect_room(x0, x1, z0, z1, wall_tex=wall, floor_tex=floor)
+                    for (x0, x1, z0, z1), wall, floor in zip(house.rooms, house.walls, house.floors)
                 ]
-                for a, b in zip(rooms, rooms[1:]):
-                    inner.connect_rooms(a, b, min_z=-DOOR / 2, max_z=DOOR / 2)
-                for kind, color, x, z, _ in house.landmarks:
-                    ent = entity.Box(color=color) if kind == "box" else entity.Ball(color=color)
-                    inner.place_entity(ent, pos=np.array([x, 0.0, z]), dir=0.0)
-                inner.place_agent(pos=np.array([1.0, 0.0, 0.0]), dir=0.0)
+                for a, b, axis, c in house.doors:
+                    span = {"min_z": c - DOOR / 2, "max_z": c + DOOR / 2} if axis == "x" else {}
+                    span = span or {"min_x": c - DOOR / 2, "max_x": c + DOOR / 2}
+                    inner.connect_rooms(rooms[a], rooms[b], **span)
+                for lm in house.landmarks:
+                    size = LANDMARKS[lm.kind][0]
+                    if lm.kind in COLOURED:
+                        ent = {"box": entity.Box, "ball": entity.Ball, "key": entity.Key}[lm.kind](color=lm.color)
+                    else:
+                        ent = entity.MeshEnt(mesh_name=lm.kind, height=size)
+                    inner.place_entity(ent, pos=np.array([lm.x, 0.0, lm.z]), dir=lm.dir)
+                if signs:
+                    for pos, facing, text in room_signs(house):
+                        inner.entities.append(entity.TextFrame(pos=pos, dir=facing, str=text, height=0.25))
+                inner.place_agent(pos=np.array([house.rooms[0][0] + 1.0, 0.0, house.rooms[0][2] + 1.0]), dir=0.0)
 
         if self.world is not None:
             self.world.close()
@@ -229,56 +398,182 @@ def expert_step(
     return 1
 
 
+STYLES = {"r2r": (6.0, 12.0, 7), "rxr": (12.0, 30.0, 20)}  # geodesic range (m), most reference waypoints
+
+
+def _heading(a: np.ndarray, b: np.ndarray) -> float:
+    """MiniWorld heading from a to b (dir_vec = (cos d, 0, -sin d); larger d is further left)."""
+    return math.atan2(-(b[2] - a[2]), b[0] - a[0])
+
+
+def _turn(delta: float) -> str | None:
+    """ "left" / "right" / "around", or None for (nearly) straight on."""
+    d = (delta + math.pi) % (2 * math.pi) - math.pi
+    if abs(d) < math.radians(35):
+        return None
+    if abs(d) > math.radians(135):
+        return "around"
+    return "left" if d > 0 else "right"
+
+
+def _side(p: np.ndarray, q: np.ndarray, lm: Landmark) -> str:
+    """Which side of the walking direction p -> q the landmark is on."""
+    u = (q[0] - p[0], -(q[2] - p[2]))
+    v = (lm.x - p[0], -(lm.z - p[2]))
+    return "left" if u[0] * v[1] - u[1] * v[0] > 0 else "right"
+
+
+def _segments(house: House, locations: np.ndarray) -> list[tuple[int, int, int]]:
+    """The rooms the path visits in order: (room, first index, last index) of its locations."""
+    out: list[list[int]] = []
+    for i, p in enumerate(locations):
+        room = house.room_at(float(p[0]), float(p[2]))
+        if room is None:
+            continue
+        if out and out[-1][0] == room:
+            out[-1][2] = i
+        else:
+            out.append([room, i, i])
+    return [tuple(x) for x in out]
+
+
+def describe_path(
+    house: House, locations: np.ndarray, heading: float, goal: Landmark, style: str, rng: np.random.Generator
+) -> str:
+    """An instruction for the path `locations` (T, 3) walked from `heading` to `goal`: R2R-like (rooms,
+    turns, one passed landmark per room, the goal; ~25-35 words) or RxR-like (also textures, distances,
+    every passed landmark and its side, the goal's surroundings; ~70-130 words)."""
+    segs = _segments(house, locations)
+    sentences = []
+    for n, (room, a, b) in enumerate(segs):
+        first, last = n == 0, n == len(segs) - 1
+        pts = locations[a : b + 1]
+        h_in = heading if first else _heading(pts[0], pts[min(4, len(pts) - 1)])
+        target = np.array([goal.x, 0.0, goal.z]) if last else pts[-1]
+        h_out = _heading(pts[max(len(pts) - 5, 0)] if not last else pts[0], target)
+        turn = _turn(h_out - h_in)
+        passed = []
+        for lm in house.landmarks:
+            if lm.room != room or lm == goal:
+                continue
+            d = np.hypot(pts[:, 0] - lm.x, pts[:, 2] - lm.z)
+            c = int(np.argmin(d))
+            if d[c] < 2.0 and len(pts) > 1:
+                passed.append((lm, _side(pts[max(c - 1, 0)], pts[min(c + 1, len(pts) - 1)], lm)))
+        name = house.names[room]
+        metres = max(1, round(float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))))
+        if style == "r2r":
+            past = f" past the {passed[0][0].words}" if passed else ""
+            if first:
+                verb = ["walk out of", "exit", "leave"][int(rng.integers(3))]
+                head = f"Turn {turn} and {verb}" if turn else verb.capitalize()
+                sentences.append(f"{head} the {name}{past}.")
+            elif last:
+                turned = f", turn {turn}" if turn else ""
+                sentences.append(f"Enter the {name}{turned} and stop next to the {goal.words}.")
+            else:
+                then = f" and turn {turn}" if turn else " and continue straight"
+                sentences.append(f"Go through the doorway into the {name}{past}{then}.")
+            continue
+        wall, floor = WALLS[house.walls[room]], FLOORS[house.floors[room]]
+        passing = "".join(f", passing the {lm.words} on your {side}" for lm, side in passed)
+        if first:
+            sentences.append(f"You are standing in the {name}, the room with {wall} walls and a {floor} floor.")
+            move = {None: "Walk straight ahead", "around": "Turn around and walk"}.get(turn, f"Turn {turn} and walk")
+            sentences.append(f"{move} about {metres} metres to the doorway{passing}.")
+        elif last:
+            sentences.append(f"Go through the doorway into the {name}, which has a {floor} floor.")
+            move = {None: "Look straight ahead", "around": "Turn around"}.get(turn, f"Turn {turn}")
+            others = [lm for lm in house.landmarks if lm.room == room and lm != goal]
+            near = f", not far from the {others[0].words}" if others else ""
+            sentences.append(f"{move}: you will see the {goal.words}{near}.")
+            sentences.append(f"Walk up to the {goal.words} and stop right next to it. That is your goal.")
+        else:
+            sentences.append(f"Go through the doorway into the {name}, the room with {wall} walls.")
+            move = {None: "Keep going straight", "around": "Turn around and walk"}.get(turn, f"Turn {turn} and walk")
+            sentences.append(f"{move} about {metres} metres to the next doorway{passing}.")
+    return " ".join(sentences)
+
+
+def _goal_point(grid: Grid, house: House, lm: Landmark) -> np.ndarray:
+    """A reachable point about a metre in front of the landmark, towards its room's middle."""
+    x0, x1, z0, z1 = house.rooms[lm.room]
+    d = np.array([(x0 + x1) / 2 - lm.x, (z0 + z1) / 2 - lm.z])
+    d /= max(float(np.linalg.norm(d)), 1e-9)
+    gx, gz = grid.nearest_free(lm.x + d[0] * (lm.radius + 0.9), lm.z + d[1] * (lm.radius + 0.9))
+    return np.array([gx, 0.0, gz])
+
+
+def _expert_rollout(grid: Grid, field: np.ndarray, start: np.ndarray, heading: float):
+    """The expert's dense locations and actions from `start` (stepping as the env does, no walls hit)."""
+    walls = Grid(grid.house, AGENT_RADIUS - 0.1)  # lenient cells: where the env lets the agent stand
+    locations, actions, pos, h = [start.copy()], [], start.copy(), heading
+    for _ in range(500):
+        a = expert_step(pos, h, grid, field, float(field[grid.cell(pos[0], pos[2])]))
+        actions.append(a)
+        if a == 0:
+            break
+        if a == 1:
+            new = pos + FORWARD_M * np.array([math.cos(h), 0.0, -math.sin(h)])
+            if walls.free[walls.cell(new[0], new[2])]:
+                pos = new
+                locations.append(pos.copy())
+        else:
+            h += math.radians(TURN_DEG if a == 2 else -TURN_DEG)
+    return np.stack(locations), actions
+
+
+def _waypoints(locations: np.ndarray, most: int, spacing: float = 2.0) -> np.ndarray:
+    """Sparse reference path: points at equal arc length along the dense path, about `spacing` apart,
+    5 to `most` of them, first and last included."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(locations, axis=0), axis=1))])
+    n = int(np.clip(round(arc[-1] / spacing) + 1, 5, most))
+    idx = np.searchsorted(arc, np.linspace(0.0, arc[-1], n), side="left").clip(0, len(locations) - 1)
+    return locations[idx]
+
+
 def generate_episodes(split: str, count: int, style: str = "r2r", per_house: int = 3) -> list[dict]:
-    """`count` episodes in the VLN-CE schema (plus `_gt` entries under "gt"), deterministic per
-    split: houses of `train` seeds 0.., `val_seen` the same houses with other starts and goals,
-    `val_unseen` seeds from 1_000_000. `style` "r2r": the goal is 1-2 rooms away; "rxr": the last
-    room, with a landmark-by-landmark instruction."""
+    """`count` episodes in the VLN-CE schema (plus `_gt` entries under "gt"), deterministic per split:
+    houses of `train` seeds 0.., `val_seen` the same houses with other starts and goals, `val_unseen`
+    seeds from 1_000_000. Start in one room, goal next to a landmark of another at a geodesic distance
+    of 6-12 m (`style` "r2r", 5-7 reference waypoints) or 12-30 m ("rxr"; the longest path the house
+    allows when it is smaller), instruction from `describe_path`."""
     if split not in ("train", "val_seen", "val_unseen"):
         raise ValueError(f"split must be train, val_seen or val_unseen, got {split!r}")
-    if style not in ("r2r", "rxr"):
-        raise ValueError(f"style must be 'r2r' or 'rxr', got {style!r}")
+    if style not in STYLES:
+        raise ValueError(f"style must be one of {', '.join(STYLES)}, got {style!r}")
+    if count < 0 or per_house < 1:
+        raise ValueError(f"count must be >= 0 and per_house >= 1, got {count}, {per_house}")
+    lo, hi, most = STYLES[style]
     base = 1_000_000 if split == "val_unseen" else 0
-    episodes = []
+    episodes, fields = [], {}
     for k in range(count):
         house_seed = base + k // per_house
         rng = np.random.default_rng([house_seed, k % per_house, 1 if split == "val_seen" else 0, style == "rxr"])
-        house = make_house(house_seed)
-        grid, walls = Grid(house, AGENT_RADIUS + EXPERT_CLEARANCE), Grid(house, AGENT_RADIUS - 0.1)  # lenient cells
-        n = len(house.rooms)
-        goal_room = n - 1 if style == "rxr" else int(min(n - 1, rng.integers(1, 3)))
-        cands = [lm for lm in house.landmarks if lm[4] == goal_room]
-        kind, color, lx, lz, _ = cands[int(rng.integers(len(cands)))]
-        gx, gz = grid.nearest_free(lx, lz - np.sign(lz) * 1.0)
-        goal = np.array([gx, 0.0, gz])
-        x0, x1, z0, z1 = house.rooms[0]
-        sx, sz = grid.nearest_free(float(rng.uniform(x0 + 0.8, x1 - 0.8)), float(rng.uniform(z0 + 0.8, z1 - 0.8)))
-        start = np.array([sx, 0.0, sz])
-        heading = float(rng.uniform(-math.pi, math.pi))
-        field = grid.distance_field(goal[0], goal[2])
-        locations, actions, pos, h = [start.copy()], [], start.copy(), heading
-        for _ in range(500):
-            a = expert_step(pos, h, grid, field, float(field[grid.cell(pos[0], pos[2])]))
-            actions.append(a)
-            if a == 0:
+        if house_seed not in fields:
+            house = make_house(house_seed)
+            grid = Grid(house, AGENT_RADIUS + EXPERT_CLEARANCE)
+            goals = [_goal_point(grid, house, lm) for lm in house.landmarks]
+            fields = {house_seed: (house, grid, goals, [grid.distance_field(g[0], g[2]) for g in goals])}
+        house, grid, goals, goal_fields = fields[house_seed]
+        best = None
+        for _ in range(100):
+            g = int(rng.integers(len(house.landmarks)))
+            room = int(rng.choice([r for r in range(len(house.rooms)) if r != house.landmarks[g].room]))
+            x0, x1, z0, z1 = house.rooms[room]
+            sx, sz = grid.nearest_free(float(rng.uniform(x0 + 0.8, x1 - 0.8)), float(rng.uniform(z0 + 0.8, z1 - 0.8)))
+            d = float(goal_fields[g][grid.cell(sx, sz)])
+            if not np.isfinite(d) or house.room_at(sx, sz) == house.landmarks[g].room:
+                continue
+            miss = max(lo - d, d - hi, 0.0)
+            if best is None or miss < best[0]:
+                best = (miss, g, np.array([sx, 0.0, sz]), d)
+            if miss == 0.0:
                 break
-            if a == 1:
-                new = pos + FORWARD_M * np.array([math.cos(h), 0.0, -math.sin(h)])
-                if walls.free[walls.cell(new[0], new[2])]:
-                    pos = new
-                    locations.append(pos.copy())
-            else:
-                h += math.radians(TURN_DEG if a == 2 else -TURN_DEG)
-        doors = [np.array([(a[1] + b[0]) / 2, 0.0, 0.0]) for a, b in zip(house.rooms, house.rooms[1:])][:goal_room]
-        reference = [start, *doors, goal]
-        words = [f"Walk out of the {house.names[0]}"]
-        for r in range(1, goal_room + 1):
-            seen = [lm for lm in house.landmarks if lm[4] == r - 1 and style == "rxr"]
-            if seen:
-                words.append(f"keep the {seen[0][1]} {seen[0][0]} on your {'left' if seen[0][3] < 0 else 'right'}")
-            words.append(f"go through the doorway into the {house.names[r]}")
-        words.append(f"stop next to the {color} {kind}")
-        instruction = ", ".join(words[:-1]) + " and " + words[-1] + "."
+        _, g, start, distance = best
+        heading = float(rng.uniform(-math.pi, math.pi))
+        locations, actions = _expert_rollout(grid, goal_fields[g], start, heading)
+        instruction = describe_path(house, locations, heading, house.landmarks[g], style, rng)
         eid = f"{split}_{style}_{k}"
         episodes.append(
             {
@@ -287,15 +582,11 @@ def generate_episodes(split: str, count: int, style: str = "r2r", per_house: int
                 "scene_id": f"miniworld/house_{house_seed}",
                 "start_position": start.tolist(),
                 "start_rotation": _yaw_to_quaternion(heading),
-                "info": {"geodesic_distance": float(field[grid.cell(start[0], start[2])])},
-                "goals": [{"position": goal.tolist(), "radius": 3.0}],
-                "reference_path": [p.tolist() for p in reference],
+                "info": {"geodesic_distance": distance},
+                "goals": [{"position": goals[g].tolist(), "radius": 3.0}],
+                "reference_path": _waypoints(locations, most).tolist(),
                 "instruction": {"instruction_text": instruction},
-                "gt": {
-                    "locations": [p.tolist() for p in locations],
-                    "actions": actions,
-                    "forward_steps": len(locations) - 1,
-                },
+                "gt": {"locations": locations.tolist(), "actions": actions, "forward_steps": len(locations) - 1},
             }
         )
     return episodes
