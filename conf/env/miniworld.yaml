@@ -3,3 +3,4 @@ name: miniworld
 max_steps: 500
 image_size: 224
 success_distance: 3.0
+signs: true        # room-name signs on the walls
