@@ -184,7 +184,7 @@ class Sessions:
         with self.lock:
             if len(self.items) >= self.options.max_sessions:
                 raise HTTPError(
-                    503,
+                    429,
                     f"server holds max_sessions={self.options.max_sessions} sessions; DELETE one or wait "
                     f"{self.options.idle_timeout_s:g} s for idle ones to be freed",
                 )

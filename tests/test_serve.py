@@ -1,0 +1,310 @@
+"""tools/serve.py on loopback with a real HTTP client: parity with eval/run.py, isolated sessions,
+one-line 4xx refusals, idle sessions freed, and the reference robot client."""
+
+import base64
+import io
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from PIL import Image
+
+from eval.run import build_agent, run_episode
+from eval.streaming import StreamingAgent
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+
+import robot_client  # noqa: E402
+import serve  # noqa: E402
+
+# seed 7: a tiny random StreamVLN that moves (most seeds STOP at once), ours at 0.9 keeps 72 of 729
+OVERRIDES = ["seed=7", "pruner=ours", "ratio=0.9", "serve.mode=chunk", "serve.max_steps=100"]
+
+
+def config(*overrides):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose(config_name="serve", overrides=[*OVERRIDES, *overrides])
+
+
+def png(rgb: np.ndarray, fmt: str = "PNG") -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format=fmt)
+    return buf.getvalue()
+
+
+def frames(seed: int, n: int, size: int = 64) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(n)]
+
+
+FIELDS = ("actions", "model_called", "kept_current", "kept_history", "output", "steps", "done")
+
+
+def summary(result: dict) -> tuple:
+    return tuple(result[k] for k in FIELDS)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One intra-op thread: the tiny model gains nothing from more, and shared cores oversubscribe."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def server():
+    cfg = config()
+    app, _ = serve.build_app(cfg)
+    with serve.ServerThread(app) as url, httpx.Client(base_url=url, timeout=30) as client:
+        yield client, cfg, app.state.sessions.backend
+
+
+@pytest.fixture(scope="module")
+def strict_server(server):
+    """Same model, tight limits: 2 steps per session, 2 sessions, 0.3 s idle timeout, 0.5 MB bodies."""
+    _, _, backend = server
+    options = serve.ServeOptions(mode="chunk", idle_timeout_s=0.3, max_sessions=2, max_steps=2, max_body_mb=0.5)
+    app = serve.create_app(backend, options, {"model": "streamvln"})
+    with serve.ServerThread(app) as url, httpx.Client(base_url=url, timeout=30) as client:
+        yield client
+
+
+def new_session(client, instruction="Walk into the kitchen and stop by the red box.", **extra) -> str:
+    r = client.post("/sessions", json={"instruction": instruction, **extra})
+    assert r.status_code == 201, r.text
+    return r.json()["session_id"]
+
+
+def step(client, sid, rgb) -> dict:
+    r = client.post(f"/sessions/{sid}/step", content=png(rgb), headers={"content-type": "image/png"})
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_health_names_model_pruner_ratio_device(server):
+    client, _, _ = server
+    h = client.get("/health").json()
+    assert (h["status"], h["model"], h["preset"], h["pruner"], h["ratio"], h["device"]) == (
+        "ok",
+        "streamvln",
+        "tiny",
+        "ours",
+        0.9,
+        "cpu",
+    )
+
+
+class Recorder:
+    """An agent that remembers the actions it returned."""
+
+    def __init__(self, agent):
+        self.agent, self.actions = agent, []
+
+    def reset(self, instruction):
+        self.agent.reset(instruction)
+
+    def act(self, obs):
+        self.actions.append(self.agent.act(obs))
+        return self.actions[-1]
+
+    @property
+    def last_call(self):
+        return self.agent.last_call
+
+
+def test_miniworld_episode_through_server_equals_run_episode(server):
+    from eval.envs.miniworld import MiniWorldVLN, load_miniworld
+
+    client, cfg, _ = server
+    try:
+        env = MiniWorldVLN(max_steps=40, image_size=64)
+        episode = load_miniworld("val_unseen", 1)[0]
+        env.reset(episode)
+    except Exception as err:  # no EGL / miniworld on this machine
+        pytest.skip(f"MiniWorld cannot render here: {err}")
+    ref = Recorder(build_agent(cfg))
+    record = run_episode(ref, env, episode)
+    robot = robot_client.EnvRobot(env, episode)
+    out = robot_client.drive(
+        str(client.base_url), episode.instruction, robot, mode="step", prefetch=0, echo=lambda *a: None
+    )
+    assert len(ref.actions) == 40 and ref.actions[:3] == [2, 2, 1]  # crosses the 32-step window
+    assert out["actions"] == ref.actions
+    assert robot.metrics()["path_length"] == pytest.approx(record["path_length"])
+    called = [r for r in out["responses"] if r["model_called"]]
+    assert 1 < len(called) < 40 and {r["kept_current"] for r in called} == {72} == set(record["kept_current_tokens"])
+    assert [r["steps"] for r in out["responses"]] == list(range(1, 41))
+
+
+def run_alone(cfg, instruction, mode, stream) -> list[tuple]:
+    agent = StreamingAgent(build_agent(cfg), instruction, mode, max_steps=100)
+    out = []
+    for rgb in stream:
+        out.append(summary(agent.step(rgb).to_dict()))
+        if agent.done:
+            break
+    return out
+
+
+def test_interleaved_and_concurrent_sessions_equal_each_alone(server):
+    client, cfg, _ = server
+    a_frames, b_frames = frames(2, 4), frames(1, 10)
+    a_text, b_text = "Walk into the kitchen and stop by the red box.", "Turn around and exit the bedroom."
+    alone_a = run_alone(cfg, a_text, "chunk", a_frames)
+    alone_b = run_alone(cfg, b_text, "step", b_frames)
+    # A: 4 model calls in one KV-cache window, 17 actions; B: one action per frame, 3 calls, STOP at 10
+    assert [r[0] for r in alone_a] == [[1, 3], [1] * 7, [1] * 7, [0]] and alone_a[-1][5:] == (17, True)
+    assert [r[0] for r in alone_b] == [[1], [3]] + [[1]] * 7 + [[0]] and sum(r[1] for r in alone_b) == 3
+
+    a, b = new_session(client, a_text), new_session(client, b_text, mode="step")
+    inter_a, inter_b = [], []
+    for i in range(max(len(alone_a), len(alone_b))):
+        if i < len(alone_a):
+            inter_a.append(summary(step(client, a, a_frames[i])))
+        if i < len(alone_b):
+            inter_b.append(summary(step(client, b, b_frames[i])))
+    assert (inter_a, inter_b) == (alone_a, alone_b)
+
+    results = {}
+
+    def run(name, sid, stream, n):
+        results[name] = [summary(step(client, sid, rgb)) for rgb in stream[:n]]
+
+    a, b = new_session(client, a_text), new_session(client, b_text, mode="step")
+    threads = [
+        threading.Thread(target=run, args=("a", a, a_frames, len(alone_a))),
+        threading.Thread(target=run, args=("b", b, b_frames, len(alone_b))),
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert (results["a"], results["b"]) == (alone_a, alone_b)
+    for sid in (a, b):
+        assert client.delete(f"/sessions/{sid}").json() == {"deleted": sid}
+
+
+def gif(rgb):
+    return png(rgb, "GIF")
+
+
+def test_bad_requests_get_a_one_line_4xx_and_the_server_keeps_answering(server, strict_server):
+    client, _, _ = server
+    sid = new_session(client)
+    rgb = frames(2, 1)[0]
+    assert step(client, sid, rgb)["actions"] == [1, 3]  # fixes the session's frame size to 64 x 64
+    raw = {"content-type": "image/png"}
+    ok_json = {"image": base64.b64encode(png(rgb)).decode()}
+    cases = [
+        ("post", "/sessions", dict(content=b"not json"), 400, "JSON object"),
+        ("post", "/sessions", dict(json=[1, 2]), 400, "got a JSON list"),
+        ("post", "/sessions", dict(json={}), 422, "instruction: missing"),
+        ("post", "/sessions", dict(json={"instruction": "  "}), 422, "non-empty string"),
+        ("post", "/sessions", dict(json={"instruction": "go", "mode": "fly"}), 422, "mode must be one of chunk, step"),
+        ("post", "/sessions/feedbeef/step", dict(content=png(rgb), headers=raw), 404, "unknown session 'feedbeef'"),
+        ("delete", "/sessions/feedbeef", {}, 404, "unknown session"),
+        ("post", f"/sessions/{sid}/step", dict(content=b"hello", headers=raw), 400, "not a PNG or JPEG image"),
+        ("post", f"/sessions/{sid}/step", dict(content=b"", headers=raw), 400, "empty body"),
+        ("post", f"/sessions/{sid}/step", dict(content=png(rgb)[:200], headers=raw), 400, "cannot decode"),
+        ("post", f"/sessions/{sid}/step", dict(content=gif(rgb), headers=raw), 415, "GIF images are not accepted"),
+        (
+            "post",
+            f"/sessions/{sid}/step",
+            dict(content=b"x", headers={"content-type": "text/plain"}),
+            415,
+            "text/plain",
+        ),
+        ("post", f"/sessions/{sid}/step", dict(content=png(rgb[..., 0]), headers=raw), 422, "mode L has 1 channel"),
+        (
+            "post",
+            f"/sessions/{sid}/step",
+            dict(content=png(np.dstack([rgb, rgb[..., :1]])), headers=raw),
+            422,
+            "mode RGBA has 4 channel",
+        ),
+        ("post", f"/sessions/{sid}/step", dict(content=png(rgb[:32]), headers=raw), 422, "must be 64 x 64 (H x W)"),
+        ("post", f"/sessions/{sid}/step", dict(json={"frame": 1}), 422, "image: missing"),
+        ("post", f"/sessions/{sid}/step", dict(json={"image": "%%%"}), 400, "not valid base64"),
+        ("post", f"/sessions/{sid}/step", dict(json={"image": 5}), 422, "image must be a base64 string"),
+        (
+            "post",
+            f"/sessions/{sid}/step",
+            dict(json={**ok_json, "depth": base64.b64encode(png(rgb[:8, :8, 0])).decode()}),
+            422,
+            "depth must be a numeric (H, W) map of the frame's size (64, 64)",
+        ),
+        ("post", f"/sessions/{sid}/step", dict(json={**ok_json, "pose": [1, 2, 3]}), 422, "pose must be a 4 x 4"),
+    ]
+    for method, path, kwargs, status, reason in cases:
+        r = getattr(client, method)(path, **kwargs)
+        detail = r.json()["detail"]
+        assert (r.status_code, isinstance(detail, str) and "\n" not in detail) == (status, True), (path, r.text)
+        assert reason in detail, (reason, detail)
+        assert client.get("/health").status_code == 200
+    depth = (np.arange(64 * 64, dtype=np.uint16).reshape(64, 64)).copy()
+    good = {**ok_json, "depth": base64.b64encode(png(depth)).decode(), "pose": np.eye(4).tolist()}
+    r = client.post(f"/sessions/{sid}/step", json=good)
+    assert r.status_code == 200 and r.json()["steps"] > 1
+    client.delete(f"/sessions/{sid}")
+
+    strict = strict_server
+    r = strict.post("/sessions/x/step", content=b"\0" * (600 * 1024), headers=raw)
+    assert r.status_code == 404  # the session is checked before the body is read
+    sid = new_session(strict)
+    r = strict.post(f"/sessions/{sid}/step", content=b"\0" * (600 * 1024), headers=raw)
+    assert (r.status_code, "exceeds serve.max_body_mb=0.5" in r.json()["detail"]) == (413, True)
+    while not step(strict, sid, rgb)["done"]:
+        pass
+    r = strict.post(f"/sessions/{sid}/step", content=png(rgb), headers=raw)
+    assert r.status_code == 409 and f"session {sid} is over after 2 steps" in r.json()["detail"]
+    new_session(strict)
+    r = strict.post("/sessions", json={"instruction": "go"})
+    assert r.status_code == 429 and "max_sessions=2" in r.json()["detail"]
+    assert strict.get("/health").json()["sessions"] == 2
+
+
+def test_idle_sessions_are_freed(strict_server):
+    client = strict_server
+    deadline = time.monotonic() + 5
+    while client.get("/health").json()["sessions"] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    sid = new_session(client)
+    assert client.get("/health").json()["sessions"] == 1
+    time.sleep(0.5)  # idle timeout 0.3 s, reaper every 0.075 s
+    assert client.get("/health").json()["sessions"] == 0
+    r = client.post(f"/sessions/{sid}/step", content=png(frames(4, 1)[0]), headers={"content-type": "image/png"})
+    assert r.status_code == 404 and "freed after idling" in r.json()["detail"]
+
+
+def test_client_streams_a_folder_with_the_next_request_in_flight(server, tmp_path):
+    client, cfg, _ = server
+    stream = frames(5, 6)
+    for i, rgb in enumerate(stream):
+        Image.fromarray(rgb).save(tmp_path / f"{i:03d}.png")
+    text = "Go down the hallway and stop at the door."
+    lines = []
+    robot = robot_client.FolderRobot(tmp_path)
+    out = robot_client.drive(str(client.base_url), text, robot, mode="chunk", prefetch=1, echo=lines.append)
+    alone = run_alone(cfg, text, "chunk", stream)
+    n = len(out["responses"])
+    assert [summary(r) for r in out["responses"]] == alone[:n] and n == min(len(alone), len(stream))
+    assert out["actions"] == robot.executed == [a for r in out["responses"] for a in r["actions"]]
+    assert len(lines) == n + 1 and lines[0].startswith("request    1  rtt") and "p90" in lines[-1]
+
+
+def test_serve_options_name_the_bad_value():
+    with pytest.raises(ValueError, match="serve.mode must be one of chunk, step, got 'fly'"):
+        serve.ServeOptions(mode="fly")
+    with pytest.raises(ValueError, match=r"serve.image_size must be null or \[H, W\]"):
+        serve.ServeOptions(image_size=[0, 3])
+    with pytest.raises(ValueError, match="serve.idle_timeout_s must be > 0"):
+        serve.ServeOptions(idle_timeout_s=0)
