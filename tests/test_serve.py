@@ -65,15 +65,15 @@ def server():
     cfg = config()
     app, _ = serve.build_app(cfg)
     with serve.ServerThread(app) as url, httpx.Client(base_url=url, timeout=30) as client:
-        yield client, cfg, app.state.sessions.backend
+        yield client, cfg, app.state.sessions
 
 
 @pytest.fixture(scope="module")
 def strict_server(server):
     """Same model, tight limits: 2 steps per session, 2 sessions, 0.3 s idle timeout, 0.5 MB bodies."""
-    _, _, backend = server
+    _, _, sessions = server
     options = serve.ServeOptions(mode="chunk", idle_timeout_s=0.3, max_sessions=2, max_steps=2, max_body_mb=0.5)
-    app = serve.create_app(backend, options, {"model": "streamvln"})
+    app = serve.create_app(sessions.backend, options, {"model": "streamvln"})
     with serve.ServerThread(app) as url, httpx.Client(base_url=url, timeout=30) as client:
         yield client
 
@@ -145,33 +145,42 @@ def test_miniworld_episode_through_server_equals_run_episode(server):
     assert [r["steps"] for r in out["responses"]] == list(range(1, 41))
 
 
-def run_alone(cfg, instruction, mode, stream) -> list[tuple]:
+def logits(agent: StreamingAgent) -> torch.Tensor:
+    """The next-token logits of the agent's last model call (from its own episode state)."""
+    return agent.state.values["last_logits"].clone()
+
+
+def run_alone(cfg, instruction, mode, stream) -> tuple[list[tuple], list[torch.Tensor]]:
+    """Each step's summary and logits of one episode on a backend of its own."""
     agent = StreamingAgent(build_agent(cfg), instruction, mode, max_steps=100)
-    out = []
+    out, lg = [], []
     for rgb in stream:
         out.append(summary(agent.step(rgb).to_dict()))
+        lg.append(logits(agent))
         if agent.done:
             break
-    return out
+    return out, lg
 
 
 def test_interleaved_and_concurrent_sessions_equal_each_alone(server):
-    client, cfg, _ = server
+    client, cfg, sessions = server
     a_frames, b_frames = frames(2, 4), frames(1, 10)
     a_text, b_text = "Walk into the kitchen and stop by the red box.", "Turn around and exit the bedroom."
-    alone_a = run_alone(cfg, a_text, "chunk", a_frames)
-    alone_b = run_alone(cfg, b_text, "step", b_frames)
+    alone_a, logits_a = run_alone(cfg, a_text, "chunk", a_frames)
+    alone_b, logits_b = run_alone(cfg, b_text, "step", b_frames)
     # A: 4 model calls in one KV-cache window, 17 actions; B: one action per frame, 3 calls, STOP at 10
     assert [r[0] for r in alone_a] == [[1, 3], [1] * 7, [1] * 7, [0]] and alone_a[-1][5:] == (17, True)
     assert [r[0] for r in alone_b] == [[1], [3]] + [[1]] * 7 + [[0]] and sum(r[1] for r in alone_b) == 3
 
     a, b = new_session(client, a_text), new_session(client, b_text, mode="step")
     inter_a, inter_b = [], []
-    for i in range(max(len(alone_a), len(alone_b))):
+    for i in range(max(len(alone_a), len(alone_b))):  # bit-identical logits: no state leaks between sessions
         if i < len(alone_a):
             inter_a.append(summary(step(client, a, a_frames[i])))
+            assert torch.equal(logits(sessions.items[a].agent), logits_a[i])
         if i < len(alone_b):
             inter_b.append(summary(step(client, b, b_frames[i])))
+            assert torch.equal(logits(sessions.items[b].agent), logits_b[i])
     assert (inter_a, inter_b) == (alone_a, alone_b)
 
     results = {}
@@ -294,7 +303,7 @@ def test_client_streams_a_folder_with_the_next_request_in_flight(server, tmp_pat
     lines = []
     robot = robot_client.FolderRobot(tmp_path)
     out = robot_client.drive(str(client.base_url), text, robot, mode="chunk", prefetch=1, echo=lines.append)
-    alone = run_alone(cfg, text, "chunk", stream)
+    alone, _ = run_alone(cfg, text, "chunk", stream)
     n = len(out["responses"])
     assert [summary(r) for r in out["responses"]] == alone[:n] and n == min(len(alone), len(stream))
     assert out["actions"] == robot.executed == [a for r in out["responses"] for a in r["actions"]]
