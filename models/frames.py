@@ -55,4 +55,5 @@ class FrameCache:
                 self.encoded[i] = (feats[row], None if att is None else att[row])
         feats = torch.stack([self.encoded[i][0] for i in indices])
         atts = [self.encoded[i][1] for i in indices]
-        return FrameTokens(feats, None if atts[0] is None else torch.stack(atts))
+        # frames encoded for a pruner that does not read attention have none: then nobody needs it
+        return FrameTokens(feats, None if any(a is None for a in atts) else torch.stack(atts))

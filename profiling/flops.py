@@ -17,7 +17,7 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from models import BACKENDS
-from pruners import FramePruner, Pruner, TokenBatch, build_pruner
+from pruners import FramePruner, LLMPruner, Pruner, TokenBatch, build_pruner
 
 
 def count_flops(fn: Callable[[], object]) -> int:
@@ -27,30 +27,55 @@ def count_flops(fn: Callable[[], object]) -> int:
     return int(counter.get_total_flops())
 
 
-def llm_prefill(lm: nn.Module, tokens: int, device: torch.device | str) -> torch.Tensor:
-    """Prefill of `tokens` positions through every decoder layer, logits for the last one only (as
-    generation computes them). Rotary tables are placeholders: FLOPs do not depend on their values."""
+def llm_prefill(lm: nn.Module, tokens: int | list[int], device: torch.device | str) -> torch.Tensor:
+    """Prefill of `tokens` positions through every decoder layer (or `tokens[i]` into layer i, for
+    pruning inside the LLM), logits for the last position only (as generation computes them).
+    Rotary tables are placeholders: FLOPs do not depend on their values."""
     cfg = lm.config
+    layers = lm.model.layers
+    lengths = [tokens] * len(layers) if isinstance(tokens, int) else list(tokens)
+    if len(lengths) != len(layers):
+        raise ValueError(f"tokens must give one length per decoder layer ({len(layers)}), got {len(lengths)}")
     head_dim = getattr(cfg, "head_dim", None) or cfg.hidden_size // cfg.num_attention_heads
-    h = torch.zeros(1, tokens, cfg.hidden_size, device=device)
-    rope = (torch.zeros(1, tokens, head_dim, device=device),) * 2
-    for layer in lm.model.layers:
+    h = None
+    for layer, n in zip(layers, lengths):
+        h = torch.zeros(1, n, cfg.hidden_size, device=device)  # shapes, not values, set the count
+        rope = (torch.zeros(1, n, head_dim, device=device),) * 2
         h = layer(h, attention_mask=None, position_embeddings=rope)
     return lm.lm_head(lm.model.norm(h[:, -1]))
 
 
+def prefill_lengths(pruner: Pruner | None, depth: int, visual_tokens: int, other_tokens: int, num_frames: int = 1):
+    """Tokens entering each of `depth` decoder layers: all of them, and for an in-LLM pruner the
+    non-visual tokens plus `visual_counts` after each of its layers."""
+    lengths, v = [], visual_tokens
+    counts = dict(zip(pruner.llm_layers, pruner.visual_counts(visual_tokens, num_frames))) if pruner else {}
+    for layer in range(depth):
+        lengths.append(other_tokens + v)
+        v = counts.get(layer, v)
+    return lengths
+
+
 def step_flops(
-    backend: str, preset: str, visual_tokens: int, text_tokens: int, pruner: str | Pruner | None = None
+    backend: str,
+    preset: str,
+    visual_tokens: int,
+    text_tokens: int,
+    pruner: str | Pruner | None = None,
+    num_frames: int = 1,
 ) -> dict:
     """FLOPs of one step: `vision` (the tower on one new frame; history frames come from the
     cache), `projector` (on `visual_tokens` tokens), `llm` (prefill of `visual_tokens +
-    text_tokens`), `pruner` (its selection on random features of the backend's shapes: current
-    frame + the StreamVLN memory), `total`."""
+    text_tokens`; with an in-LLM pruner (FastV, SparseVLM) the layers after each of its pruning
+    layers see the fewer tokens it keeps, `num_frames` frames setting its budget), `pruner` (a
+    vision-side pruner's selection on random features of the backend's shapes: current frame +
+    the StreamVLN memory; in-LLM selections are not counted), `total`."""
     if backend not in BACKENDS:
         raise KeyError(f"unknown backend {backend!r}; valid names: {', '.join(sorted(BACKENDS))}")
-    for name, v in (("visual_tokens", visual_tokens), ("text_tokens", text_tokens)):
-        if not isinstance(v, int) or v < 0:
-            raise ValueError(f"{name} must be an int >= 0, got {v!r}")
+    for name, v in (("visual_tokens", visual_tokens), ("text_tokens", text_tokens), ("num_frames", num_frames)):
+        if not isinstance(v, int) or v < (1 if name == "num_frames" else 0):
+            raise ValueError(f"{name} must be an int >= {1 if name == 'num_frames' else 0}, got {v!r}")
+    p = build_pruner(pruner) if isinstance(pruner, str) else pruner
     device = torch.device("meta")
     with device:
         model = BACKENDS[backend].from_preset(preset)
@@ -63,9 +88,11 @@ def step_flops(
     else:
         x = torch.zeros(visual_tokens, vcfg.hidden_size, device=device)
         out["projector"] = count_flops(lambda: model.mm_projector(x))
-    out["llm"] = count_flops(lambda: llm_prefill(model.llm, visual_tokens + text_tokens, device))
+    in_llm = p if isinstance(p, LLMPruner) and visual_tokens else None
+    depth = len(model.llm.model.layers)
+    lengths = prefill_lengths(in_llm, depth, visual_tokens, text_tokens, num_frames)
+    out["llm"] = count_flops(lambda: llm_prefill(model.llm, lengths, device))
     out["pruner"] = 0
-    p = build_pruner(pruner) if isinstance(pruner, str) else pruner
     if isinstance(p, FramePruner):
         n = (vcfg.image_size // vcfg.patch_size) ** 2
         gen = torch.Generator().manual_seed(0)

@@ -9,7 +9,9 @@ frames plus the current frame; history features come from the frame cache, the n
 through the vision tower). Methods run interleaved (A B C A B C ...) on one model instance whose
 pruner is swapped, every call decodes exactly `decode_tokens` tokens, and the same attention backend
 serves every method. `pruner_ms` times each vision-side pruner's selection alone on the measured
-call's tower features (StreamVLN's memory layout). Writes `efficiency.md`, `efficiency.csv` and
+call's tower features (StreamVLN's memory layout); `prefill_ms` / `decode_ms` split the LLM's time;
+TFLOPs count in-LLM pruners layer by layer. `model.device` / `model.dtype` pick where and in what
+precision it runs (CUDA events time it on a GPU). Writes `efficiency.md`, `efficiency.csv` and
 `efficiency.tex` to `out_dir`.
 """
 
@@ -18,6 +20,7 @@ from __future__ import annotations
 import csv
 import platform
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -28,6 +31,7 @@ if __package__ in (None, ""):
 
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
 from models import BACKENDS  # noqa: E402
+from models.checkpoints import dtype_of  # noqa: E402
 from models.streamvln import history_indices  # noqa: E402
 from profiling.flops import step_flops  # noqa: E402
 from profiling.timers import measure  # noqa: E402
@@ -80,12 +84,38 @@ def prepare(model, instruction: str, frames: list, history: tuple):
     return decide
 
 
+class PhaseClock:
+    """Wraps the backend's layer runner: time of its prefill calls (more than one new token) and
+    decode calls (one token) since the last `reset` (synchronising first on CUDA)."""
+
+    def __init__(self, model, device: torch.device):
+        self.forward, self.cuda = model.runner.forward, device.type == "cuda"
+        model.runner.forward = self
+        self.reset()
+
+    def reset(self) -> None:
+        self.ms = {"prefill": 0.0, "decode": 0.0}
+
+    def __call__(self, embeds, *args, **kwargs):
+        if self.cuda:
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        out = self.forward(embeds, *args, **kwargs)
+        if self.cuda:
+            torch.cuda.synchronize()
+        self.ms["prefill" if embeds.shape[1] > 1 else "decode"] += (time.perf_counter() - start) * 1e3
+        return out
+
+
 def efficiency(cfg: DictConfig) -> list[dict]:
     spec = OmegaConf.to_container(cfg.model, resolve=True)
     name, preset = spec.pop("name"), spec.pop("preset")
-    for key in ("checkpoint", "dtype", "device", "max_new_tokens"):
+    device, dtype = torch.device(spec.pop("device", "cpu")), dtype_of(spec.pop("dtype", "float32"))
+    for key in ("checkpoint", "max_new_tokens"):
         spec.pop(key, None)
     model = BACKENDS[name].from_preset(preset, seed=cfg.seed, max_new_tokens=cfg.decode_tokens, **spec)
+    model = model.to(device=device, dtype=dtype)
+    phases = PhaseClock(model, device)
     if hasattr(model, "stop_ids"):  # decode exactly `decode_tokens` for every method
         model.stop_ids = set()
     else:
@@ -98,34 +128,39 @@ def efficiency(cfg: DictConfig) -> list[dict]:
         params.pop("name")
         pruners[p] = build_pruner(p, ratio=cfg.ratio, seed=cfg.seed, **{**params, **extra.get(p, {})})
     history = encode_history(model, instruction, frames)
-    times = {p: [] for p in pruners}
+    times = {p: {"step": [], "prefill": [], "decode": []} for p in pruners}
     info = {}
     for rep in range(cfg.warmup + cfg.repeats):  # interleaved: A B C A B C ...
         for p, pruner in pruners.items():
             model.set_pruner(pruner)
-            ms = measure(prepare(model, instruction, frames, history), repeats=1, warmup=0)["median_ms"]
+            phases.reset()
+            ms = measure(prepare(model, instruction, frames, history), repeats=1, warmup=0, device=device)
             if rep >= cfg.warmup:
-                times[p].append(ms)
+                times[p]["step"].append(ms["median_ms"])
+                for phase, value in phases.ms.items():
+                    times[p][phase].append(value)
             info[p] = dict(model.last_call)
-    overhead = pruner_overhead(pruners, history[2], cfg.repeats)
+    overhead = pruner_overhead(pruners, history[2], cfg.repeats, device)
     rows = []
     for p, pruner in pruners.items():
-        t = sorted(times[p])
+        t = sorted(times[p]["step"])
         median = t[len(t) // 2]
-        visual = info[p]["prompt_tokens"]
-        flops = None
-        if not isinstance(pruner, LLMPruner):
-            vis = _visual_tokens(model, info[p])
-            flops = step_flops(name, preset, vis, visual - vis, pruner)["total"] / 1e12
+        prompt = info[p]["prompt_tokens"]
+        vis, frames_in = _visual_tokens(model, info[p], pruner)
+        flops = step_flops(name, preset, vis, prompt - vis, pruner, num_frames=frames_in)["total"] / 1e12
         rows.append(
             {
                 "method": p,
+                "ratio": cfg.ratio,
                 "latency_ms": median,
                 "p90_ms": t[min(len(t) - 1, round(0.9 * (len(t) - 1)))],
+                "prefill_ms": sorted(times[p]["prefill"])[len(t) // 2],
+                "decode_ms": sorted(times[p]["decode"])[len(t) // 2],
                 "fps": 1000.0 / median,
                 "tflops": flops,
                 "pruner_ms": overhead.get(p),
-                "prompt_tokens": visual,
+                "visual_tokens": vis,
+                "prompt_tokens": prompt,
             }
         )
     base = next(r for r in rows if r["method"] == "none") if "none" in pruners else None
@@ -135,34 +170,41 @@ def efficiency(cfg: DictConfig) -> list[dict]:
     return rows
 
 
-def pruner_overhead(pruners: dict, batch: TokenBatch, repeats: int) -> dict:
+def pruner_overhead(pruners: dict, batch: TokenBatch, repeats: int, device: torch.device | str = "cpu") -> dict:
     """Median time (ms) of each vision-side pruner's `select` on the measured call's tower
     features; in-LLM pruners run inside the prefill and get None."""
     return {
-        p: measure(lambda pruner=pruner: pruner.select(batch), repeats=repeats, warmup=1)["median_ms"]
+        p: measure(lambda pruner=pruner: pruner.select(batch), repeats=repeats, warmup=1, device=device)["median_ms"]
         for p, pruner in pruners.items()
         if p != "none" and not isinstance(pruner, LLMPruner)
     }
 
 
-def _visual_tokens(model, call: dict) -> int:
-    """Visual tokens of the measured call (kept ones, or every frame's full grid without pruning)."""
+def _visual_tokens(model, call: dict, pruner) -> tuple[int, int]:
+    """Visual tokens entering the LLM in the measured call (the kept ones; every frame's full grid
+    for an in-LLM pruner; the pooled grid without pruning) and the number of frames they cover."""
+    frames = len(call["frames"]) if "frames" in call else 1 + len(call.get("history") or [])
     if call.get("kept_current") is not None:
-        return len(call["kept_current"]) + len(call.get("kept_history") or [])
-    frames = 1 + len(call.get("history") or [])
-    side = model.grid if getattr(model, "spatial_pool", "none") == "none" else -(-model.grid // 2)
-    return frames * side * side
+        return len(call["kept_current"]) + len(call.get("kept_history") or []), frames
+    if not hasattr(model, "grid"):  # NaVILA: 2x2-downsampled grid of every frame slot
+        side = -(-(model.vision.config.image_size // model.vision.config.patch_size) // 2)
+        return frames * side * side, frames
+    pooled = getattr(model, "spatial_pool", "none") != "none" and not isinstance(pruner, LLMPruner)
+    side = -(-model.grid // 2) if pooled else model.grid
+    return frames * side * side, frames
 
 
 def write_tables(rows: list[dict], out: Path, header: str) -> str:
     out.mkdir(parents=True, exist_ok=True)
-    cols = ["method", "fps", "tflops", "latency_ms", "p90_ms", "pruner_ms", "prompt_tokens", "latency_vs_none"]
-    cols.append("tflops_vs_none")
+    cols = ["method", "ratio", "fps", "tflops", "latency_ms", "p90_ms", "prefill_ms", "decode_ms", "pruner_ms"]
+    cols += ["visual_tokens", "prompt_tokens", "latency_vs_none", "tflops_vs_none"]
     fmt = {
         "fps": "{:.2f}",
         "tflops": "{:.3f}",
         "latency_ms": "{:.1f}",
         "p90_ms": "{:.1f}",
+        "prefill_ms": "{:.1f}",
+        "decode_ms": "{:.1f}",
         "pruner_ms": "{:.1f}",
         "latency_vs_none": "{:.2f}",
         "tflops_vs_none": "{:.2f}",

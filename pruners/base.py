@@ -153,6 +153,11 @@ class LLMPruner(Pruner):
             raise ValueError(f"pruner {self.name!r} needs text tokens after the last visual token")
         self.budget = self.keep_for(v // num_frames) * num_frames
 
+    def visual_counts(self, visual_tokens: int, num_frames: int = 1) -> tuple[int, ...]:
+        """Visual tokens left after each layer of `llm_layers` when a prefill starts with
+        `visual_tokens` of `num_frames` frames (merged tokens included): the shapes FLOP counts need."""
+        raise NotImplementedError
+
     def prune_in_llm(self, layer: int, attn: Tensor, hidden: Tensor, visual_index: Tensor) -> LLMPrune:
         """Prune the visual tokens at `visual_index` `(V,)` after decoder `layer`. attn
         `(B, H, T, L)`: that layer's attention probabilities from the T text tokens after the last

@@ -44,6 +44,9 @@ class FastVPruner(LLMPruner):
         self.agg_layer = agg_layer
         self.llm_layers = (agg_layer - 1,)
 
+    def visual_counts(self, visual_tokens: int, num_frames: int = 1) -> tuple[int, ...]:
+        return (min(self.keep_for(visual_tokens // num_frames) * num_frames, visual_tokens),)
+
     def prune_in_llm(self, layer: int, attn: Tensor, hidden: Tensor, visual_index: Tensor) -> LLMPrune:
         if layer not in self.llm_layers:
             raise ValueError(f"fastv prunes after layer {self.llm_layers[0]} only, got layer {layer}")

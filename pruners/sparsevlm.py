@@ -183,6 +183,18 @@ class SparseVLMPruner(LLMPruner):
         self.raters = rater_mask(inputs_embeds[:, visual_index], text)  # (B, T)
         self.schedule = keep_schedule(int(visual_index.numel()), self.budget)
 
+    def visual_counts(self, visual_tokens: int, num_frames: int = 1) -> tuple[int, ...]:
+        schedule = keep_schedule(visual_tokens, self.keep_for(visual_tokens // num_frames) * num_frames)
+        counts, v = [], visual_tokens
+        for target in schedule:
+            k = max(1, min(target, v - 1))
+            if self.recycle and k < v:
+                n = min(v - k, int((v - k) * RECYCLE_FRACTION) + 1)
+                k += int(n / TOKENS_PER_CLUSTER) + 1
+            counts.append(k)
+            v = k
+        return tuple(counts)
+
     def prune_in_llm(self, layer: int, attn: Tensor, hidden: Tensor, visual_index: Tensor) -> LLMPrune:
         if layer not in self.llm_layers:
             raise ValueError(f"sparsevlm prunes after layers {self.llm_layers}, got layer {layer}")

@@ -76,3 +76,52 @@ def test_full_preset_on_meta_device():
     assert 2e13 < f["llm"] < 3e13  # Qwen2-7B prefill of 1828 tokens
     with pytest.raises(ValueError, match="visual_tokens"):
         step_flops("streamvln", "tiny", -1, 0)
+
+
+def layer_flops(cfg, length):
+    h, i, hd = cfg.hidden_size, cfg.intermediate_size, cfg.hidden_size // cfg.num_attention_heads
+    kv = cfg.num_key_value_heads * hd
+    return 2 * (2 * length * h * h + 2 * length * h * kv + 2 * length * length * h + 3 * length * h * i)
+
+
+@pytest.mark.parametrize(
+    "name, kwargs",
+    [
+        ("fastv", {"agg_layer": 2}),
+        ("sparsevlm", {"layers": [0, 1, 2]}),
+        ("sparsevlm", {"layers": [1, 2, 3], "recycle": False}),
+    ],
+)
+def test_in_llm_pruners_count_every_layer_at_its_own_length(name, kwargs):
+    from pruners import build_pruner
+
+    m = build_backend("streamvln", preset="tiny")
+    pruner = build_pruner(name, ratio=0.9, **kwargs)
+    v, t = 9 * 729, 40
+    f = step_flops("streamvln", "tiny", v, t, pruner=pruner, num_frames=9)
+    counts = dict(zip(pruner.llm_layers, pruner.visual_counts(v, 9)))
+    lengths, cur = [], v
+    for layer in range(m.llm.config.num_hidden_layers):
+        lengths.append(t + cur)
+        cur = counts.get(layer, cur)
+    cfg = m.llm.config
+    assert f["llm"] == sum(layer_flops(cfg, n) for n in lengths) + 2 * cfg.hidden_size * cfg.vocab_size
+    assert lengths[-1] < lengths[0] / 5 and f["llm"] < step_flops("streamvln", "tiny", v, t)["llm"]
+
+
+@pytest.mark.parametrize("name, kwargs", [("fastv", {"agg_layer": 2}), ("sparsevlm", {"layers": [0, 1, 2]})])
+def test_visual_counts_match_what_the_layer_runner_prefills(name, kwargs):
+    from profiling.flops import prefill_lengths
+    from pruners import build_pruner
+
+    pruner = build_pruner(name, ratio=0.9, **kwargs)
+    m = build_backend("streamvln", preset="tiny", pruner=pruner)
+    seen = []
+    for layer in m.llm.model.layers:
+        layer.register_forward_pre_hook(lambda mod, args: seen.append(args[0].shape[1]))
+    m.reset("walk to the red box")
+    m.act(torch.randint(0, 255, (64, 64, 3), dtype=torch.uint8).numpy())
+    depth = len(m.llm.model.layers)
+    visual = 729  # the first call: the current frame only, unpooled for an in-LLM pruner
+    expect = prefill_lengths(pruner, depth, visual, m.last_call["prompt_tokens"] - visual, 1)
+    assert seen[:depth] == expect and expect[-1] < expect[0]

@@ -33,4 +33,8 @@ def test_efficiency_table_runs_and_writes_all_formats(tmp_path):
     assert float(none["latency_vs_none"]) == 1.0 and float(ours["tflops"]) < float(none["tflops"])
     assert int(ours["prompt_tokens"]) < int(rows[2]["prompt_tokens"])  # fastv prunes inside the LLM
     assert float(ours["pruner_ms"]) > 0 and none["pruner_ms"] == "" and rows[2]["pruner_ms"] == ""
+    for r in rows:
+        assert float(r["prefill_ms"]) + float(r["decode_ms"]) <= float(r["latency_ms"]) and float(r["tflops"]) > 0
+        assert float(r["ratio"]) == 0.9
+    assert int(rows[2]["visual_tokens"]) == 9 * 729 and int(ours["visual_tokens"]) == 9 * 72
     assert (tmp_path / "efficiency.md").read_text().count("|") > 20 and (tmp_path / "efficiency.tex").is_file()

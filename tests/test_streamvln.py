@@ -173,3 +173,13 @@ def test_switching_to_an_attention_pruner_reencodes_cached_frames():
     m.act(frames(1, seed=1)[0])
     assert len(m.last_call["kept_current"]) == 72
     assert all(att is not None for _, att in m.frames.encoded.values())
+
+
+def test_frames_cached_with_and_without_attention_mix_for_a_pruner_that_reads_none():
+    m = tiny(seed=7, pruner=build_pruner("vispruner", ratio=0.9))
+    run(m, 2)  # cached with attention
+    m.set_pruner(build_pruner("ours", ratio=0.9))
+    m.frames.add(frames(1, seed=2)[0])
+    mixed = m.frames.tokens([0, 1, 2])  # frame 2 encoded now, without attention
+    assert mixed.attention is None and mixed.features.shape[0] == 3
+    assert torch.equal(mixed.features[:2], m.frames.tokens([0, 1]).features)
