@@ -23,6 +23,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
@@ -40,9 +41,15 @@ from pruners import LLMPruner, TokenBatch, build_pruner  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def record_frames(steps: int, image_size: int) -> tuple[str, list]:
-    """Instruction and the first `steps` frames of the expert on the first val_unseen episode."""
+def record_frames(steps: int, image_size: int, source: str = "miniworld") -> tuple[str, list]:
+    """Instruction and the first `steps` frames of the expert on the first val_unseen episode
+    (`source="random"`: seeded uniform noise frames, for machines that cannot render)."""
     episode = load_miniworld("val_unseen", 1)[0]
+    if source == "random":
+        rng = np.random.default_rng(0)
+        return episode.instruction, [rng.integers(0, 256, (image_size, image_size, 3), np.uint8) for _ in range(steps)]
+    if source != "miniworld":
+        raise ValueError(f"frames must be 'miniworld' or 'random', got {source!r}")
     env = MiniWorldVLN(image_size=image_size)
     frames = [env.reset(episode)]
     while len(frames) < steps:
@@ -113,14 +120,15 @@ def efficiency(cfg: DictConfig) -> list[dict]:
     device, dtype = torch.device(spec.pop("device", "cpu")), dtype_of(spec.pop("dtype", "float32"))
     for key in ("checkpoint", "max_new_tokens"):
         spec.pop(key, None)
-    model = BACKENDS[name].from_preset(preset, seed=cfg.seed, max_new_tokens=cfg.decode_tokens, **spec)
-    model = model.to(device=device, dtype=dtype)
+    with device:  # random init directly on the device (the full preset has billions of weights)
+        model = BACKENDS[name].from_preset(preset, seed=cfg.seed, max_new_tokens=cfg.decode_tokens, **spec)
+    model = model.to(dtype=dtype)
     phases = PhaseClock(model, device)
     if hasattr(model, "stop_ids"):  # decode exactly `decode_tokens` for every method
         model.stop_ids = set()
     else:
         model.end_id = -1
-    instruction, frames = record_frames(cfg.steps, 224)
+    instruction, frames = record_frames(cfg.steps, 224, cfg.frames)
     extra = OmegaConf.to_container(cfg.pruner_args, resolve=True)
     pruners = {}
     for p in cfg.pruners:  # conf/pruner/<name>.yaml settings, as eval/run.py uses them
@@ -235,7 +243,8 @@ def main() -> None:
         rows = efficiency(cfg)
         header = (
             f"{cfg.model.name} preset={cfg.model.preset} ratio={cfg.ratio} repeats={cfg.repeats} "
-            f"decode_tokens={cfg.decode_tokens} | torch {torch.__version__}, {platform.machine()}, "
+            f"decode_tokens={cfg.decode_tokens} frames={cfg.frames} device={cfg.model.device} "
+            f"dtype={cfg.model.dtype} | torch {torch.__version__}, {platform.machine()}, "
             f"{torch.get_num_threads()} threads"
         )
         print(

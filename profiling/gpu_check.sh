@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# One prepared GPU check (under 8 minutes on an H100; installs nothing). Run from the repository root:
+#   OUT=/some/dir bash profiling/gpu_check.sh
+# Writes to $OUT: gpu.txt (card, versions), gpu_tests.txt (the CUDA tests), efficiency_small/ and
+# efficiency_full/ (the efficiency table on CUDA: `small` in float32, `full` with random weights in
+# bfloat16 when the card has >= 40 GiB), bench_pruners.md (the pruner benchmark on CUDA).
+set -uo pipefail
+OUT=${OUT:-outputs/gpu_check}
+mkdir -p "$OUT"
+export WANDB_MODE=disabled PYGLET_HEADLESS=true
+step() { echo "== $1 ($(date +%T))" | tee -a "$OUT/log.txt"; }
+run() { timeout "$1" "${@:2}" >>"$OUT/log.txt" 2>&1 || echo "   exit $? (see log.txt)" | tee -a "$OUT/log.txt"; }
+
+step "card"
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
+  python -c "import torch, transformers; print('torch', torch.__version__, 'cuda', torch.version.cuda, '| transformers', transformers.__version__)"; } >"$OUT/gpu.txt" 2>&1
+cat "$OUT/gpu.txt"
+
+FRAMES=miniworld
+python -c "from eval.envs.miniworld import MiniWorldVLN, load_miniworld; MiniWorldVLN(image_size=32).reset(load_miniworld('val_unseen', 1)[0])" \
+  >/dev/null 2>&1 || FRAMES=random
+echo "frames: $FRAMES" | tee -a "$OUT/gpu.txt"
+
+step "CUDA tests"
+timeout 120 python -m pytest -q -m gpu -p no:cacheprovider >"$OUT/gpu_tests.txt" 2>&1; tail -3 "$OUT/gpu_tests.txt"
+
+step "efficiency table, small preset, float32"
+run 150 python profiling/run.py model.preset=small model.device=cuda model.dtype=float32 \
+  "pruners=[none,ours,sparsevlm,divprune,vispruner,fastv]" "pruner_args.sparsevlm.layers=[2,5,9]" \
+  frames=$FRAMES repeats=10 warmup=2 out_dir="$OUT/efficiency_small"
+cat "$OUT/efficiency_small/efficiency.md" 2>/dev/null
+
+MEM=$(python -c "import torch; print(torch.cuda.get_device_properties(0).total_memory // 2**30)")
+if [ "$MEM" -ge 40 ]; then
+  step "efficiency table, full preset (random weights), bfloat16"
+  run 210 python profiling/run.py model.preset=full model.device=cuda model.dtype=bfloat16 \
+    "pruners=[none,ours,sparsevlm,divprune,vispruner]" "pruner_args.sparsevlm.layers=[2,6,15]" \
+    frames=$FRAMES repeats=5 warmup=1 out_dir="$OUT/efficiency_full"
+  cat "$OUT/efficiency_full/efficiency.md" 2>/dev/null
+fi
+
+step "pruner benchmark on CUDA"
+timeout 90 python profiling/bench_pruners.py --device cuda --repeats 20 --naive-limit-s 10 >"$OUT/bench_pruners.md" 2>>"$OUT/log.txt"
+cat "$OUT/bench_pruners.md"
+step "done"
