@@ -67,3 +67,15 @@ def test_aggregate_and_errors():
         episode_metrics(np.zeros((0, 2)), np.zeros((2, 2)), np.zeros(2), True)
     with pytest.raises(ValueError, match="dtw"):
         episode_metrics(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros(2), True, dtw="fast")
+
+
+def test_fastdtw_is_exact_on_short_paths_and_an_upper_bound_on_long_ones():
+    pytest.importorskip("fastdtw")
+    rng = np.random.default_rng(3)
+    q, r = rng.normal(size=(3, 3)), rng.normal(size=(2, 3))
+    goal = r[-1]
+    exact = episode_metrics(q, r, goal, True, dtw="exact")["dtw"]
+    assert episode_metrics(q, r, goal, True, dtw="fastdtw")["dtw"] == pytest.approx(exact, rel=1e-12)
+    q, r = np.cumsum(rng.normal(size=(60, 3)), 0), np.cumsum(rng.normal(size=(45, 3)), 0)
+    fast, exact = (episode_metrics(q, r, r[-1], True, dtw=d)["dtw"] for d in ("fastdtw", "exact"))
+    assert fast >= exact - 1e-9 and fast <= 1.5 * exact
