@@ -295,7 +295,7 @@ def create_app(backend, options: ServeOptions, info: dict | None = None):
             result = await run_in_threadpool(run_step, sid, session, request.headers.get("content-type", ""), body)
         finally:
             sessions.release(session)
-        return {**result, "server_ms": (time.perf_counter() - start) * 1e3}
+        return JSONResponse({**result, "server_ms": (time.perf_counter() - start) * 1e3})
 
     def run_step(sid: str, session: Session, content_type: str, body: bytes) -> dict:
         agent = session.agent
