@@ -6,10 +6,12 @@ pruner, on the same frames in one run (passes interleaved), printed as a Markdow
 
 Sessions run in `chunk` mode, so every request is one model call (plus the queued actions it
 returns); a session that stops is replaced by a new one and the frame stream goes on. Frames are
-PNG-encoded before timing. HTTP overhead = round trip minus the agent time the server reports
-(transport, routing, PNG decode, JSON; "in handler": body read, decode and thread hand-off
-inside the server's handler); "/step - direct" pairs each request with the same request made
-directly (same frames, same actions).
+encoded (PNG, or JPEG with `--format jpeg`) before timing; the direct calls get the decoded pixels.
+Each frame goes directly and over HTTP back to back, so both see the same machine load, and their
+actions must agree. req/s: one sequential client, 1000 / mean ms. HTTP overhead: round trip minus
+the agent time the server reports (transport, routing, image decode, JSON); "in handler": the part
+inside the server's handler (body read, decode, thread hand-off); "/step - direct": each request
+minus the same request made directly.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 from robot_client import encode  # noqa: E402
-from serve import ServerThread, build_app  # noqa: E402
+from serve import ServerThread, build_app, rgb_image  # noqa: E402
 
 from eval.streaming import StreamingAgent  # noqa: E402
 
@@ -59,59 +61,44 @@ def config(pruner: str, ratio: float, seed: int):
         return compose(config_name="serve", overrides=[f"pruner={pruner}", f"ratio={ratio}", f"seed={seed}"])
 
 
-def direct_pass(backend, frames: list[np.ndarray]) -> np.ndarray:
-    """Milliseconds of each `StreamingAgent.step`, a new session after each STOP."""
-    agent, out = None, []
-    for rgb in frames:
+def lockstep_pass(backend, client: httpx.Client, frames: list[np.ndarray], bodies: list[bytes], flip: int):
+    """Each frame once through `StreamingAgent.step` and once through `/step`, back to back (which
+    goes first alternates), both sessions in lockstep and renewed after each STOP. Rows: direct ms,
+    round-trip ms, server-handler ms, server-agent ms."""
+    agent, sid, rows = None, None, []
+    for i, (rgb, body) in enumerate(zip(frames, bodies)):
         if agent is None or agent.done:
             agent = StreamingAgent(backend, INSTRUCTION, "chunk")
-        start = time.perf_counter()
-        agent.step(rgb)
-        out.append((time.perf_counter() - start) * 1e3)
-    return np.array(out)
-
-
-def http_pass(client: httpx.Client, bodies: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Round-trip, server-handler and agent milliseconds of each `/step`, and the pass's wall seconds."""
-    sid, done, rtt, server_ms, agent_ms = None, True, [], [], []
-    wall = time.perf_counter()
-    for body in bodies:
-        if done:
             if sid is not None:
                 client.delete(f"/sessions/{sid}")
             sid = client.post("/sessions", json={"instruction": INSTRUCTION, "mode": "chunk"}).json()["session_id"]
-        start = time.perf_counter()
-        r = client.post(f"/sessions/{sid}/step", content=body, headers={"content-type": "image/png"})
-        rtt.append((time.perf_counter() - start) * 1e3)
-        res = r.json()
-        agent_ms.append(res["latency_ms"])
-        server_ms.append(res["server_ms"])
-        done = res["done"]
-    wall = time.perf_counter() - wall
+        for first in (True, False):
+            if first == bool((i + flip) % 2):
+                start = time.perf_counter()
+                direct = agent.step(rgb)
+                direct_ms = (time.perf_counter() - start) * 1e3
+            else:
+                start = time.perf_counter()
+                res = client.post(f"/sessions/{sid}/step", content=body, headers={"content-type": "image/png"}).json()
+                rtt = (time.perf_counter() - start) * 1e3
+        if res["actions"] != direct.actions:
+            raise RuntimeError(f"request {i}: /step gave {res['actions']}, StreamingAgent.step {direct.actions}")
+        rows.append((direct_ms, rtt, res["server_ms"], res["latency_ms"]))
     client.delete(f"/sessions/{sid}")
-    return np.array(rtt), np.array(server_ms), np.array(agent_ms), wall
+    return np.array(rows)
 
 
 def bench(pruner: str, args, frames: list[np.ndarray], bodies: list[bytes]) -> dict:
-    cfg = config(pruner, args.ratio, args.seed)
-    app, _ = build_app(cfg)
+    app, _ = build_app(config(pruner, args.ratio, args.seed))
     backend = app.state.sessions.backend
-    direct, rtt, server_ms, agent_ms, walls = [], [], [], [], []
     with ServerThread(app) as url, httpx.Client(base_url=url, timeout=120) as client:
-        http_pass(client, bodies[: args.warmup])
-        direct_pass(backend, frames[: args.warmup])
-        for _ in range(args.repeats):
-            direct.append(direct_pass(backend, frames))
-            r, s, a, w = http_pass(client, bodies)
-            rtt.append(r)
-            server_ms.append(s)
-            agent_ms.append(a)
-            walls.append(w)
-    direct, rtt, agent_ms = np.concatenate(direct), np.concatenate(rtt), np.concatenate(agent_ms)
-    server_ms = np.concatenate(server_ms)
+        lockstep_pass(backend, client, frames[: args.warmup], bodies[: args.warmup], 0)
+        rows = np.concatenate([lockstep_pass(backend, client, frames, bodies, r) for r in range(args.repeats)])
+    direct, rtt, server_ms, agent_ms = rows.T
     return {
         "pruner": pruner if pruner == "none" else f"{pruner} r{args.ratio}",
-        "req_s": len(rtt) / sum(walls),
+        "req_s": 1e3 / rtt.mean(),
+        "direct_s": 1e3 / direct.mean(),
         "rtt_p50": np.percentile(rtt, 50),
         "rtt_p90": np.percentile(rtt, 90),
         "direct_p50": np.percentile(direct, 50),
@@ -125,7 +112,8 @@ def bench(pruner: str, args, frames: list[np.ndarray], bodies: list[bytes]) -> d
 
 COLUMNS = [
     ("pruner", "method", "{}"),
-    ("req_s", "HTTP req/s", "{:.1f}"),
+    ("req_s", "/step req/s", "{:.1f}"),
+    ("direct_s", "direct steps/s", "{:.1f}"),
     ("rtt_p50", "/step p50 ms", "{:.1f}"),
     ("rtt_p90", "/step p90 ms", "{:.1f}"),
     ("direct_p50", "direct p50 ms", "{:.1f}"),
@@ -149,15 +137,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--frames", choices=["miniworld", "synthetic"], default="miniworld")
     p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--format", choices=["png", "jpeg"], default="png", help="frame encoding on the wire")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     frames = record_frames(args.requests, args.frames, args.image_size)
-    bodies = [encode(f)[0] for f in frames]
+    bodies = [encode(f, args.format)[0] for f in frames]
+    frames = [rgb_image(b) for b in bodies]  # the pixels the server sees (JPEG is lossy)
     rows = [bench(name, args, frames, bodies) for name in args.pruners]
+    kib = np.mean([len(b) for b in bodies]) / 1024
     print(
         f"tiny StreamVLN, chunk mode, {args.requests} requests x {args.repeats} passes, {args.frames} frames "
-        f"{args.image_size}x{args.image_size} PNG ({np.mean([len(b) for b in bodies]) / 1024:.0f} KiB), "
+        f"{args.image_size}x{args.image_size} {args.format.upper()} ({kib:.0f} KiB), "
         f"torch {torch.__version__} with {args.threads} thread(s), {platform.processor() or platform.machine()}\n"
     )
     print("| " + " | ".join(c[1] for c in COLUMNS) + " |")
