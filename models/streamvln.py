@@ -72,6 +72,16 @@ PRESETS = {
             hidden_size=896, intermediate_size=4864, num_hidden_layers=12, num_attention_heads=14, num_key_value_heads=2
         ),
     ),
+    # the model-zoo agent trained on the embedded benchmark (tools/train_zoo.py): 112 px frames, an 8 x 8
+    # patch grid, every 4-step call a window start with 4 memory frames, no pooling
+    "zoo_miniworld": dict(
+        image_size=112,
+        vision=dict(hidden_size=96, intermediate_size=192, num_hidden_layers=2, num_attention_heads=4),
+        llm=dict(
+            hidden_size=128, intermediate_size=256, num_hidden_layers=3, num_attention_heads=4, num_key_value_heads=2
+        ),
+        model=dict(num_history=4, window=4, spatial_pool="none", max_new_tokens=8),
+    ),
     # the released shapes: SigLIP-so400m (26 of 27 layers), Qwen2-7B
     "full": dict(
         vision=dict(hidden_size=1152, intermediate_size=4304, num_hidden_layers=26, num_attention_heads=16),
@@ -189,12 +199,15 @@ class StreamVLN(nn.Module):
 
     @classmethod
     def from_preset(cls, preset: str = "tiny", seed: int = 0, pruner: Pruner | None = None, **kwargs) -> "StreamVLN":
-        """Random-init model of a named size (`tiny`, `small`, `full`), seeded."""
+        """Random-init model of a named size (`tiny`, `small`, `full`, `zoo_miniworld`), seeded; a
+        preset's own backend settings (e.g. the zoo's window) come before `kwargs`."""
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
         spec = PRESETS[preset]
         tokenizer = build_tiny_tokenizer()
-        vision = SiglipVisionConfig(image_size=384, patch_size=14, vision_use_head=False, **spec["vision"])
+        size = spec.get("image_size", 384)
+        vision = SiglipVisionConfig(image_size=size, patch_size=14, vision_use_head=False, **spec["vision"])
+        kwargs = {**spec.get("model", {}), **kwargs}
         llm_kw = dict(vocab_size=len(tokenizer) + 2, max_position_embeddings=32768, rope_theta=1e6, rms_norm_eps=1e-6)
         llm = Qwen2Config(**{**llm_kw, **spec["llm"]}, tie_word_embeddings=False)
         torch.manual_seed(seed)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from eval.envs.miniworld import (
+    GOAL_PHRASES,
     LANDMARKS,
     Grid,
     House,
@@ -164,3 +165,14 @@ def test_landmark_radii_match_the_miniworld_entities():
         else:
             ent = entity.MeshEnt(mesh_name=kind, height=size)
         assert abs(ent.radius - radius) < 0.01, kind
+
+
+def test_goal_style_starts_in_the_landmarks_room_and_names_it():
+    eps = generate_episodes("train", 9, "goal")
+    for e in eps:
+        house = make_house(int(e["scene_id"].rsplit("_", 1)[-1]))
+        start, goal = e["start_position"], e["goals"][0]["position"]
+        assert house.room_at(start[0], start[2]) == house.room_at(goal[0], goal[2])
+        words = e["instruction"]["instruction_text"]
+        assert any(words == p.format(lm.words) for lm in house.landmarks for p in GOAL_PHRASES)
+    assert np.mean([e["info"]["geodesic_distance"] for e in eps]) > 3.0

@@ -183,3 +183,15 @@ def test_frames_cached_with_and_without_attention_mix_for_a_pruner_that_reads_no
     mixed = m.frames.tokens([0, 1, 2])  # frame 2 encoded now, without attention
     assert mixed.attention is None and mixed.features.shape[0] == 3
     assert torch.equal(mixed.features[:2], m.frames.tokens([0, 1]).features)
+
+
+def test_zoo_preset_calls_every_4_steps_with_4_memory_frames_of_64_tokens():
+    m = build_backend("streamvln", preset="zoo_miniworld", pruner=build_pruner("ours", ratio=0.9))
+    assert (m.grid, m.window_size, m.num_history, m.spatial_pool) == (8, 4, 4, "none")
+    m.reset("go to the red box and stop.")
+    calls = []
+    for t, f in enumerate(frames(9, seed=3)):
+        m.act(f)
+        if m.last_call.get("step") == t:
+            calls.append((t, m.last_call["history"], len(m.last_call["kept_current"])))
+    assert (8, [0, 2, 4, 6], 6) in calls  # a window start: 4 memory frames, 6 of 64 tokens kept at ratio 0.9

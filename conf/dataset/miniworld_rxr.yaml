@@ -1,4 +1,5 @@
-# Generated RxR-like episodes (goal in the last room, landmark-by-landmark instructions); env=miniworld.
+# Generated RxR-like episodes (12-30 m through several rooms, ~130-word instructions with turns, distances
+# and passed landmarks); pair with env=miniworld.
 name: miniworld_rxr
 split: val_unseen
 count: 30

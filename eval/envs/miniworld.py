@@ -398,7 +398,9 @@ def expert_step(
     return 1
 
 
-STYLES = {"r2r": (6.0, 12.0, 7), "rxr": (12.0, 30.0, 20)}  # geodesic range (m), most reference waypoints
+# geodesic range (m), most reference waypoints; "goal": the zoo's single-room object-goal curriculum
+STYLES = {"r2r": (6.0, 12.0, 7), "rxr": (12.0, 30.0, 20), "goal": (3.0, 6.0, 5)}
+GOAL_PHRASES = ["Go to the {} and stop.", "Walk to the {} and stop there.", "Find the {} and stop next to it."]
 
 
 def _heading(a: np.ndarray, b: np.ndarray) -> float:
@@ -537,7 +539,8 @@ def generate_episodes(split: str, count: int, style: str = "r2r", per_house: int
     houses of `train` seeds 0.., `val_seen` the same houses with other starts and goals, `val_unseen`
     seeds from 1_000_000. Start in one room, goal next to a landmark of another at a geodesic distance
     of 6-12 m (`style` "r2r", 5-7 reference waypoints) or 12-30 m ("rxr"; the longest path the house
-    allows when it is smaller), instruction from `describe_path`."""
+    allows when it is smaller), instruction from `describe_path`; `style` "goal": start and landmark
+    in the same room, 3-6 m apart (score it with a success distance of 1 m), "Go to the <landmark> and stop."."""
     if split not in ("train", "val_seen", "val_unseen"):
         raise ValueError(f"split must be train, val_seen or val_unseen, got {split!r}")
     if style not in STYLES:
@@ -549,7 +552,8 @@ def generate_episodes(split: str, count: int, style: str = "r2r", per_house: int
     episodes, fields = [], {}
     for k in range(count):
         house_seed = base + k // per_house
-        rng = np.random.default_rng([house_seed, k % per_house, 1 if split == "val_seen" else 0, style == "rxr"])
+        style_id = list(STYLES).index(style)
+        rng = np.random.default_rng([house_seed, k % per_house, 1 if split == "val_seen" else 0, style_id])
         if house_seed not in fields:
             house = make_house(house_seed)
             grid = Grid(house, AGENT_RADIUS + EXPERT_CLEARANCE)
@@ -559,11 +563,12 @@ def generate_episodes(split: str, count: int, style: str = "r2r", per_house: int
         best = None
         for _ in range(100):
             g = int(rng.integers(len(house.landmarks)))
-            room = int(rng.choice([r for r in range(len(house.rooms)) if r != house.landmarks[g].room]))
-            x0, x1, z0, z1 = house.rooms[room]
+            goal_room = house.landmarks[g].room
+            rooms = [goal_room] if style == "goal" else [r for r in range(len(house.rooms)) if r != goal_room]
+            x0, x1, z0, z1 = house.rooms[int(rng.choice(rooms))]
             sx, sz = grid.nearest_free(float(rng.uniform(x0 + 0.8, x1 - 0.8)), float(rng.uniform(z0 + 0.8, z1 - 0.8)))
             d = float(goal_fields[g][grid.cell(sx, sz)])
-            if not np.isfinite(d) or house.room_at(sx, sz) == house.landmarks[g].room:
+            if not np.isfinite(d) or (house.room_at(sx, sz) == goal_room) != (style == "goal"):
                 continue
             miss = max(lo - d, d - hi, 0.0)
             if best is None or miss < best[0]:
@@ -573,7 +578,10 @@ def generate_episodes(split: str, count: int, style: str = "r2r", per_house: int
         _, g, start, distance = best
         heading = float(rng.uniform(-math.pi, math.pi))
         locations, actions = _expert_rollout(grid, goal_fields[g], start, heading)
-        instruction = describe_path(house, locations, heading, house.landmarks[g], style, rng)
+        if style == "goal":
+            instruction = GOAL_PHRASES[int(rng.integers(len(GOAL_PHRASES)))].format(house.landmarks[g].words)
+        else:
+            instruction = describe_path(house, locations, heading, house.landmarks[g], style, rng)
         eid = f"{split}_{style}_{k}"
         episodes.append(
             {
