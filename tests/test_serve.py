@@ -271,6 +271,8 @@ def test_bad_requests_get_a_one_line_4xx_and_the_server_keeps_answering(server, 
     sid = new_session(strict)
     r = strict.post(f"/sessions/{sid}/step", content=b"\0" * (600 * 1024), headers=raw)
     assert (r.status_code, "exceeds serve.max_body_mb=0.5" in r.json()["detail"]) == (413, True)
+    r = strict.post(f"/sessions/{sid}/step", content=iter([b"\0" * 300_000] * 2), headers=raw)  # chunked
+    assert (r.status_code, "exceeds serve.max_body_mb=0.5" in r.json()["detail"]) == (413, True)
     while not step(strict, sid, rgb)["done"]:
         pass
     r = strict.post(f"/sessions/{sid}/step", content=png(rgb), headers=raw)
@@ -279,6 +281,24 @@ def test_bad_requests_get_a_one_line_4xx_and_the_server_keeps_answering(server, 
     r = strict.post("/sessions", json={"instruction": "go"})
     assert r.status_code == 429 and "max_sessions=2" in r.json()["detail"]
     assert strict.get("/health").json()["sessions"] == 2
+
+
+def test_a_failing_step_is_a_500_that_closes_only_its_session(server):
+    client, _, sessions = server
+    rgb = frames(2, 1)[0]
+    broken, healthy = new_session(client), new_session(client)
+
+    def fail(*args):
+        raise RuntimeError("backend failed")
+
+    sessions.items[broken].agent.step = fail
+    r = client.post(f"/sessions/{broken}/step", content=png(rgb), headers={"content-type": "image/png"})
+    assert r.status_code == 500
+    assert r.json()["detail"] == f"internal error (RuntimeError: backend failed); session {broken} was closed"
+    assert client.get("/health").status_code == 200
+    assert client.post(f"/sessions/{broken}/step", content=png(rgb)).status_code == 404
+    assert step(client, healthy, rgb)["actions"] == [1, 3]
+    client.delete(f"/sessions/{healthy}")
 
 
 def test_idle_sessions_are_freed(strict_server):
@@ -308,6 +328,8 @@ def test_client_streams_a_folder_with_the_next_request_in_flight(server, tmp_pat
     assert [summary(r) for r in out["responses"]] == alone[:n] and n == min(len(alone), len(stream))
     assert out["actions"] == robot.executed == [a for r in out["responses"] for a in r["actions"]]
     assert len(lines) == n + 1 and lines[0].startswith("request    1  rtt") and "p90" in lines[-1]
+    with pytest.raises(RuntimeError, match="POST /sessions: HTTP 422: mode must be one of chunk, step"):
+        robot_client.drive(str(client.base_url), text, robot_client.FolderRobot(tmp_path), mode="fly")
 
 
 def test_serve_options_name_the_bad_value():

@@ -103,6 +103,14 @@ class EnvRobot:
         )
 
 
+def reason(resp: httpx.Response) -> str:
+    """The server's one-line `detail`, or the body of a response without one."""
+    try:
+        return str(resp.json()["detail"])
+    except (ValueError, KeyError, TypeError):
+        return resp.text[:200]
+
+
 def drive(
     url: str,
     instruction: str,
@@ -124,33 +132,31 @@ def drive(
     body = {"instruction": instruction, **({"mode": mode} if mode else {})}
     r = client.post("/sessions", json=body)
     if r.status_code != 201:
-        raise RuntimeError(f"POST /sessions: HTTP {r.status_code}: {r.json().get('detail', r.text)}")
+        raise RuntimeError(f"POST /sessions: HTTP {r.status_code}: {reason(r)}")
     sid = r.json()["session_id"]
     frames: queue.Queue = queue.Queue(maxsize=1)  # motor -> inference: a frame to plan from, None: stop
     chunks: queue.Queue = queue.Queue()  # inference -> motor: a response, or the error that ended the run
     responses: list[dict] = []
 
     def infer() -> None:
-        while (frame := frames.get()) is not None:
-            data, kind = encode(frame, fmt)
-            start = time.perf_counter()
-            try:
+        try:
+            while (frame := frames.get()) is not None:
+                data, kind = encode(frame, fmt)
+                start = time.perf_counter()
                 resp = client.post(f"/sessions/{sid}/step", content=data, headers={"content-type": kind})
-            except httpx.HTTPError as err:
-                chunks.put(RuntimeError(f"request {len(responses)}: {type(err).__name__}: {err}"))
-                return
-            rtt = (time.perf_counter() - start) * 1e3
-            if resp.status_code != 200:
-                chunks.put(RuntimeError(f"request {len(responses)}: HTTP {resp.status_code}: {resp.json()['detail']}"))
-                return
-            res = {**resp.json(), "rtt_ms": rtt}
-            responses.append(res)
-            kept = "-" if res["kept_current"] is None else res["kept_current"]
-            echo(
-                f"request {len(responses):4d}  rtt {rtt:7.1f} ms  model {res['latency_ms']:7.1f} ms  "
-                f"kept {kept}  actions {''.join(SYMBOLS[a] for a in res['actions'])}"
-            )
-            chunks.put(res)
+                rtt = (time.perf_counter() - start) * 1e3
+                if resp.status_code != 200:
+                    raise RuntimeError(f"request {len(responses) + 1}: HTTP {resp.status_code}: {reason(resp)}")
+                res = {**resp.json(), "rtt_ms": rtt}
+                responses.append(res)
+                kept = "-" if res["kept_current"] is None else res["kept_current"]
+                echo(
+                    f"request {len(responses):4d}  rtt {rtt:7.1f} ms  model {res['latency_ms']:7.1f} ms  "
+                    f"kept {kept}  actions {''.join(SYMBOLS[a] for a in res['actions'])}"
+                )
+                chunks.put(res)
+        except Exception as err:  # handed to the motor thread, which stops and raises it
+            chunks.put(err)
 
     worker = threading.Thread(target=infer, daemon=True)
     worker.start()

@@ -172,7 +172,7 @@ class Sessions:
     def expire(self) -> list[str]:
         limit = time.monotonic() - self.options.idle_timeout_s
         with self.lock:
-            old = [k for k, s in self.items.items() if not s.busy and s.last_used < limit]
+            old = [k for k, s in self.items.items() if s is not None and not s.busy and s.last_used < limit]
             for k in old:
                 del self.items[k]
         for k in old:
@@ -252,10 +252,13 @@ def create_app(backend, options: ServeOptions, info: dict | None = None):
         length = request.headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > max_body:
             raise HTTPError(413, f"body of {int(length)} bytes exceeds serve.max_body_mb={options.max_body_mb:g}")
-        body = await request.body()
-        if len(body) > max_body:
-            raise HTTPError(413, f"body of {len(body)} bytes exceeds serve.max_body_mb={options.max_body_mb:g}")
-        return body
+        chunks, size = [], 0
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > max_body:
+                raise HTTPError(413, f"body of over {max_body} bytes exceeds serve.max_body_mb={options.max_body_mb:g}")
+            chunks.append(chunk)
+        return b"".join(chunks)
 
     @app.get("/health")
     async def health():
