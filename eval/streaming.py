@@ -136,7 +136,8 @@ class EpisodeState:
 class StreamingAgent:
     """One episode of `backend` (a StreamVLN / NaVILA agent, possibly shared): `step(rgb)` -> the
     actions to execute before the next frame. `max_steps` bounds the episode (VLN-CE: 500);
-    `image_size` fixes the frame size (default: the first frame's)."""
+    `image_size` fixes the frame size (default: the first frame's). The episode ends at STOP, at
+    `max_steps` or when a step raises."""
 
     def __init__(
         self,
@@ -160,7 +161,7 @@ class StreamingAgent:
         self.lock = backend_lock(backend)
         params = inspect.signature(backend.act).parameters
         self.extras = {k for k in ("depth", "pose") if k in params}
-        self.steps, self.done = 0, False
+        self.steps, self.done, self.failed = 0, False, False
         with self.lock:
             self.state = EpisodeState.fresh(backend, instruction)
 
@@ -169,6 +170,7 @@ class StreamingAgent:
         `act` takes them) and return the actions to execute before the next frame."""
         if self.done:
             reason = "called STOP" if self.steps < self.max_steps else f"reached max_steps={self.max_steps}"
+            reason = "a step failed" if self.failed else reason
             raise RuntimeError(f"episode is over ({reason} after {self.steps} steps); start a new one")
         rgb = check_frame(rgb, self.image_size)
         self.image_size = self.image_size or rgb.shape[:2]
@@ -178,15 +180,19 @@ class StreamingAgent:
             start = time.perf_counter()
             self.state.restore(self.backend)
             before = self.backend.last_call
-            actions = [self.backend.act(rgb, **kwargs)]
-            call = self.backend.last_call
-            while (
-                self.mode == "chunk"
-                and actions[-1] != 0
-                and self.backend.queue
-                and self.steps + len(actions) < self.max_steps
-            ):
-                actions.append(self.backend.act(rgb, **kwargs))
+            try:
+                actions = [self.backend.act(rgb, **kwargs)]
+                call = self.backend.last_call
+                while (
+                    self.mode == "chunk"
+                    and actions[-1] != 0
+                    and self.backend.queue
+                    and self.steps + len(actions) < self.max_steps
+                ):
+                    actions.append(self.backend.act(rgb, **kwargs))
+            except BaseException:  # the episode state may be half-updated: the episode ends here
+                self.done = self.failed = True
+                raise
             self.state = EpisodeState.capture(self.backend)
             latency = (time.perf_counter() - start) * 1e3
         self.steps += len(actions)

@@ -16,7 +16,7 @@ from hydra import compose, initialize_config_dir
 from PIL import Image
 
 from eval.run import build_agent, run_episode
-from eval.streaming import StreamingAgent
+from eval.streaming import FrameError, StreamingAgent
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
@@ -339,3 +339,23 @@ def test_serve_options_name_the_bad_value():
         serve.ServeOptions(image_size=[0, 3])
     with pytest.raises(ValueError, match="serve.idle_timeout_s must be > 0"):
         serve.ServeOptions(idle_timeout_s=0)
+
+
+def test_streaming_agent_names_the_bad_argument(server):
+    backend = server[2].backend
+    with pytest.raises(ValueError, match="mode must be one of chunk, step, got 'fly'"):
+        StreamingAgent(backend, "go", "fly")
+    with pytest.raises(ValueError, match="instruction must be a non-empty string, got ''"):
+        StreamingAgent(backend, "")
+    with pytest.raises(ValueError, match="max_steps must be an int >= 1, got 0"):
+        StreamingAgent(backend, "go", max_steps=0)
+    agent = StreamingAgent(backend, "go", image_size=(8, 8))
+    with pytest.raises(FrameError, match="rgb must be a uint8 numpy array"):
+        agent.step(np.zeros((8, 8, 3), np.float32))
+    with pytest.raises(FrameError, match=r"rgb must have 3 channels \(H, W, 3\), got shape \(8, 8, 4\) \(4 channels\)"):
+        agent.step(np.zeros((8, 8, 4), np.uint8))
+    with pytest.raises(FrameError, match=r"height and width must lie in \[1, 4096\], got 0 x 8"):
+        agent.step(np.zeros((0, 8, 3), np.uint8))
+    with pytest.raises(FrameError, match="rgb must be 8 x 8 .H x W. in this session, got 9 x 8"):
+        agent.step(np.zeros((9, 8, 3), np.uint8))
+    assert agent.steps == 0 and not agent.done
