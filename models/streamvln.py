@@ -246,6 +246,7 @@ class StreamVLN(nn.Module):
         pool = cfg.get("mm_spatial_pool_mode", "bilinear")
         kwargs.setdefault("spatial_pool", "none" if pool is None else pool)
         kwargs.setdefault("num_history", cfg.get("num_history", 8))
+        kwargs.setdefault("window", cfg.get("window", 32))
         with torch.device("meta"):
             model = cls(vision, llm, tokenizer, pruner=pruner, **kwargs)
         dt = dtype_of(dtype)

@@ -24,8 +24,15 @@ from models.tokenizer import build_tiny_tokenizer
 
 def write_streamvln(folder: str | Path, preset: str = "tiny", seed: int = 0, max_shard_bytes: int = 2**30) -> StreamVLN:
     """Write the checkpoint of `StreamVLN.from_preset(preset, seed)` to `folder`; returns the model."""
-    folder = Path(folder)
     model = StreamVLN.from_preset(preset, seed=seed)
+    save_streamvln(model, folder, f"stprune/siglip-{preset}", max_shard_bytes)
+    return model
+
+
+def save_streamvln(model: StreamVLN, folder: str | Path, tower: str, max_shard_bytes: int = 2**30) -> None:
+    """Write `model` (its weights, config and the offline tokenizer) in the released StreamVLN layout;
+    `window` is this project's field for the steps per window (32 when absent, as released)."""
+    folder = Path(folder)
     llm, vision = model.llm.config, model.vision.config
     config = {
         "architectures": ["LlavaQwenForCausalLM"],
@@ -33,7 +40,7 @@ def write_streamvln(folder: str | Path, preset: str = "tiny", seed: int = 0, max
         **{k: getattr(llm, k) for k in QWEN_FIELDS},
         "hidden_act": "silu",
         "torch_dtype": "float32",
-        "mm_vision_tower": f"stprune/siglip-{preset}",
+        "mm_vision_tower": tower,
         "vision_config": {"num_attention_heads": vision.num_attention_heads, "image_size": vision.image_size},
         "mm_hidden_size": vision.hidden_size,
         "mm_projector_type": "mlp2x_gelu",
@@ -46,6 +53,7 @@ def write_streamvln(folder: str | Path, preset: str = "tiny", seed: int = 0, max
         "image_aspect_ratio": "anyres_max_9",
         "num_history": model.num_history,
         "num_future_steps": 4,
+        "window": model.window_size,
         "tokenizer_model_max_length": 32768,
         "tokenizer_padding_side": "right",
         "use_mm_proj": True,
@@ -53,7 +61,6 @@ def write_streamvln(folder: str | Path, preset: str = "tiny", seed: int = 0, max
     write_safetensors(model.checkpoint_state(), folder, max_shard_bytes)
     (folder / "config.json").write_text(json.dumps(config, indent=2))
     build_tiny_tokenizer().save_pretrained(folder)
-    return model
 
 
 def write_navila(folder: str | Path, preset: str = "tiny", seed: int = 0, max_shard_bytes: int = 2**30) -> NaVILA:

@@ -1,0 +1,52 @@
+"""The zoo trainer: expert chunk labels, target tokens, and a loss whose minimiser the agent then executes."""
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from models.streamvln import StreamVLN, parse_actions
+from tools.train_zoo import Rollout, batch_loss, expert_chunk, fit, target_ids
+
+
+def test_target_tokens_parse_back_to_the_chunk():
+    m = StreamVLN.from_preset("zoo_miniworld")
+    for chunk in ([1, 1, 2, 3], [3, 0], [0]):
+        ids = target_ids(m, chunk)
+        assert ids[-1] == m.end_id and parse_actions(m.tokenizer.decode(ids)) == chunk
+
+
+def test_fitting_two_calls_makes_the_agent_execute_them():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (9, 112, 112, 3), dtype=np.uint8)
+    ro = Rollout("go to the red box and stop.", frames, [(0, [1, 1, 2, 3]), (4, [3, 3, 1, 0])])
+    m = StreamVLN.from_preset("zoo_miniworld", seed=1)
+    before = float(batch_loss(m, [(ro, 0, [1, 1, 2, 3]), (ro, 4, [3, 3, 1, 0])]))
+    cfg = OmegaConf.create({"batch_size": 2, "lr": 3e-3, "weight_decay": 0.0})
+    fit(m, [ro], 60, cfg, np.random.default_rng(0), lambda row: None, deadline=float("inf"))
+    after = float(batch_loss(m, [(ro, 0, [1, 1, 2, 3]), (ro, 4, [3, 3, 1, 0])]))
+    assert after < 0.05 * before
+    m.reset(ro.instruction)
+    assert [m.act(f) for f in frames[:8]] == [1, 1, 2, 3, 3, 3, 1, 0]
+
+
+def test_expert_chunk_matches_the_expert_and_restores_the_agent():
+    from eval.envs.miniworld import MiniWorldVLN, load_miniworld
+
+    try:
+        env = MiniWorldVLN(image_size=32)
+        episode = load_miniworld("train", 1, "goal")[0]
+        env.reset(episode)
+    except Exception as err:  # no EGL / miniworld on this machine
+        pytest.skip(f"MiniWorld cannot render here: {err}")
+    for _ in range(3):
+        env.step(env.expert_action())
+    pos, heading = env.position.copy(), env.world.agent.dir
+    chunk = expert_chunk(env, 4)
+    assert np.array_equal(env.position, pos) and env.world.agent.dir == heading
+    done = []
+    for _ in range(len(chunk)):
+        done.append(env.expert_action())
+        env.step(done[-1])
+    assert done == chunk and len(chunk) == 4 or chunk[-1] == 0

@@ -1,0 +1,232 @@
+"""Train the model-zoo agent: the StreamVLN architecture (`model.preset=zoo_miniworld`) on the embedded
+MiniWorld benchmark, by behaviour cloning of the shortest-path expert and DAgger rounds.
+
+    python tools/train_zoo.py                      # conf/train_zoo.yaml
+    python tools/train_zoo.py stages='[{style: goal, episodes: 50}]' dagger_rounds=1 max_minutes=5
+
+Every sample is one model call: the instruction, the call's memory frames and current frame, and as
+target the expert's next `chunk` actions written as StreamVLN's action symbols followed by
+`<|im_end|>`, scored with the next-token loss on those tokens only (the prompt is StreamVLN's, so the
+trained agent runs through the same code path, and every pruner, as any backend). Curriculum: the
+stages in order (e.g. single-room object goals, then R2R-like episodes); after behaviour cloning on
+expert rollouts, each DAgger round rolls the current agent out (the expert's action executed with
+probability `beta`), labels the visited call states with the expert's chunk and retrains on the
+union. Deterministic from `seed`; writes the checkpoint (StreamVLN release layout) and `train.json`
+to `out`, curves to wandb (offline).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from omegaconf import DictConfig, OmegaConf
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
+from eval.metrics import aggregate  # noqa: E402
+from eval.run import run_episode  # noqa: E402
+from models.streamvln import ACTIONS, StreamVLN, history_indices  # noqa: E402
+from models.vision import to_pixels  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SYMBOLS = {v: k for k, v in ACTIONS.items()}
+
+
+@dataclass
+class Rollout:
+    """One episode's frames `(T + 1, S, S, 3)` uint8, its instruction and the labelled call steps."""
+
+    instruction: str
+    frames: np.ndarray
+    calls: list[tuple[int, list[int]]] = field(default_factory=list)  # (step, expert chunk)
+
+
+def expert_chunk(env: MiniWorldVLN, n: int) -> list[int]:
+    """The expert's next `n` actions from the env's current state (simulated with the env's own
+    collision rules, then the agent is put back); ends at its STOP."""
+    agent = env.world.agent
+    pos, heading = agent.pos.copy(), agent.dir
+    out: list[int] = []
+    try:
+        for _ in range(n):
+            out.append(env.expert_action())
+            if out[-1] == 0:
+                break
+            env._move(out[-1])
+    finally:
+        agent.pos, agent.dir = pos, heading
+    return out
+
+
+def rollout(
+    env, episode, model: StreamVLN | None, beta: float, rng, chunk: int, max_steps: int, window: int
+) -> Rollout:
+    """Run one episode, executing the expert's action with probability `beta` (always without a
+    model) and the model's otherwise; label every `window`-th step (the model's calls) with
+    `expert_chunk`."""
+    obs = env.reset(episode)
+    frames, calls = [obs], []
+    if model is not None:
+        model.reset(episode.instruction)
+    for t in range(max_steps):
+        if env.done:
+            break
+        if t % window == 0:
+            calls.append((t, expert_chunk(env, chunk)))
+        agent_action = model.act(obs) if model is not None else None
+        expert = env.expert_action()
+        action = expert if agent_action is None or rng.random() < beta else agent_action
+        obs = env.step(action)
+        frames.append(obs)
+    return Rollout(episode.instruction, np.stack(frames), calls)
+
+
+def target_ids(model: StreamVLN, chunk: list[int]) -> list[int]:
+    text = "".join(SYMBOLS[a] for a in chunk) + "<|im_end|>"
+    return model.tokenizer(text, add_special_tokens=False).input_ids
+
+
+def batch_loss(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]]) -> torch.Tensor:
+    """Mean next-token loss on the target tokens of a batch of calls (memory + current frame)."""
+    frame_lists = []
+    for ro, t, _ in items:
+        hist = history_indices(t, model.num_history)
+        frame_lists.append((hist, t))
+    pixels = to_pixels([ro.frames[i] for (ro, _, _), (hist, t) in zip(items, frame_lists) for i in [*hist, t]])
+    feats, _ = model.vision.encode(pixels.to(model.device))  # (F, N, Dv)
+    tokens = model.mm_projector(feats)  # (F, N, H)
+    emb = model.llm.get_input_embeddings()
+    seqs, labels, offset = [], [], 0
+    for (ro, t, chunk), (hist, _) in zip(items, frame_lists):
+        mem = tokens[offset : offset + len(hist)].flatten(0, 1) if hist else None
+        image = tokens[offset + len(hist)]
+        offset += len(hist) + 1
+        model.instruction = ro.instruction
+        prompt, _ = model.embed_prompt(model.prompt_text(True, bool(hist)), image, mem)  # (1, L, H)
+        target = torch.tensor(target_ids(model, chunk), device=model.device)
+        seqs.append(torch.cat([prompt[0], emb(target[:-1])]))
+        labels.append(torch.cat([torch.full((prompt.shape[1] - 1,), -100, device=model.device), target]))
+    length = max(s.shape[0] for s in seqs)
+    x = torch.stack([F.pad(s, (0, 0, 0, length - s.shape[0])) for s in seqs])  # (B, L, H), right-padded
+    y = torch.stack([F.pad(lab, (0, length - lab.shape[0]), value=-100) for lab in labels])
+    mask = torch.stack([(torch.arange(length) < s.shape[0]).long() for s in seqs]).to(model.device)
+    logits = model.llm(inputs_embeds=x, attention_mask=mask).logits  # (B, L, V)
+    return F.cross_entropy(logits.flatten(0, 1).float(), y.flatten(), ignore_index=-100)
+
+
+def fit(model, data: list[Rollout], epochs: float, cfg, rng, log, deadline: float) -> None:
+    """AdamW with cosine decay over `epochs` passes of the call samples in `data`."""
+    items = [(ro, t, chunk) for ro in data for t, chunk in ro.calls]
+    steps = max(1, int(math.ceil(epochs * len(items) / cfg.batch_size)))
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=steps, pct_start=0.05)
+    model.train()
+    order = []
+    for step in range(steps):
+        if time.time() > deadline:
+            break
+        if len(order) < cfg.batch_size:
+            order += rng.permutation(len(items)).tolist()
+        batch = [items[i] for i in order[: cfg.batch_size]]
+        del order[: cfg.batch_size]
+        loss = batch_loss(model, batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        log({"loss": loss.item(), "lr": sched.get_last_lr()[0]})
+    model.eval()
+
+
+def evaluate(model: StreamVLN, env, episodes) -> dict:
+    """Means (rates x100) of the agent's own rollouts (greedy decoding)."""
+    with torch.no_grad():
+        return aggregate([run_episode(model, env, e) for e in episodes])
+
+
+def train(cfg: DictConfig, out: Path) -> dict:
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(int(cfg.threads))
+    rng = np.random.default_rng(cfg.seed)
+    deadline = time.time() + 60 * float(cfg.max_minutes)
+    model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed)
+    size = model.vision.config.image_size
+    env = MiniWorldVLN(image_size=size, success_distance=float(cfg.success_distance))
+    history, logger, step = [], _logger(cfg, out), [0]
+
+    def log(row: dict) -> None:
+        step[0] += 1
+        if logger is not None:
+            logger.log(row, step=step[0])
+
+    report = {"stages": []}
+    try:
+        for stage in cfg.stages:
+            episodes = load_miniworld("train", int(stage.episodes), stage.style)
+            data = [rollout(env, e, None, 1.0, rng, cfg.chunk, cfg.max_steps, model.window_size) for e in episodes]
+            fit(model, data, cfg.bc_epochs, cfg, rng, log, deadline)
+            held_out = load_miniworld("val_unseen", int(cfg.eval_episodes), stage.style)
+            rounds = [evaluate(model, env, held_out)]
+            for _ in range(int(cfg.dagger_rounds)):
+                if time.time() > deadline:
+                    break
+                picks = rng.choice(len(episodes), min(len(episodes), int(cfg.dagger_episodes)), replace=False)
+                data += [
+                    rollout(env, episodes[i], model, cfg.beta, rng, cfg.chunk, cfg.max_steps, model.window_size)
+                    for i in picks
+                ]
+                fit(model, data, cfg.dagger_epochs, cfg, rng, log, deadline)
+                rounds.append(evaluate(model, env, held_out))
+            report["stages"].append({"style": stage.style, "samples": sum(len(r.calls) for r in data), "eval": rounds})
+            log({f"{stage.style}/sr": rounds[-1]["success"], f"{stage.style}/spl": rounds[-1]["spl"]})
+            history.append(rounds[-1])
+    finally:
+        if logger is not None:
+            logger.finish()
+    from tools.make_tiny_checkpoint import save_streamvln
+
+    save_streamvln(model, out, tower=f"stprune/siglip-{cfg.preset}")
+    report.update(
+        minutes=(time.time() - (deadline - 60 * float(cfg.max_minutes))) / 60, config=OmegaConf.to_container(cfg)
+    )
+    (out / "train.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+def _logger(cfg: DictConfig, out: Path):
+    if cfg.tracker != "wandb":
+        return None
+    import os
+
+    import wandb
+
+    return wandb.init(project="stprune-zoo", mode=os.environ.get("WANDB_MODE", "offline"), dir=str(out), name=out.name)
+
+
+def main() -> None:
+    import hydra
+
+    @hydra.main(config_path=str(ROOT / "conf"), config_name="train_zoo", version_base="1.3")
+    def app(cfg: DictConfig) -> None:
+        out = Path(cfg.out) if Path(cfg.out).is_absolute() else ROOT / cfg.out
+        out.mkdir(parents=True, exist_ok=True)
+        report = train(cfg, out)
+        for s in report["stages"]:
+            print(s["style"], "SR per round:", [round(r["success"], 1) for r in s["eval"]])
+
+    app()
+
+
+if __name__ == "__main__":
+    main()
