@@ -11,7 +11,10 @@ Three evaluation orders compute the same argmax at every step:
 - "lazy": with `w >= 0` a candidate's score can only fall as picks accumulate, so a stale score is
   an upper bound. Each step refreshes the leader of the stale bounds; only candidates whose bound
   reaches its exact score can win, and only those are brought up to date, against all picks they
-  have not seen, in one matrix product. A pair (candidate, pick) is computed at most once.
+  have not seen, in one matrix product. A pair (candidate, pick) is computed at most once. For a
+  single sequence (batch 1, the agent's case) the classic loop runs instead: refresh the best stale
+  bound until the best bound is exact, with a bulk refresh after a burst of stale leaders; it skips
+  the per-step passes over all M candidates.
 In float64 the orders pick identical indices (tested); in float32 a candidate whose score ties
 another's to rounding may go either way, since matrix products round differently by shape.
 """
@@ -22,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ._common import unit_cosine
+from ._common import snap_, unit_cosine
 
 _LAZY_MIN_ELEMENTS = 2**21  # M * D below this: a matvec is cheaper than lazy evaluation's per-step ops
 _GRAM_MIN_FRACTION = 0.09  # a Gram matrix pays off from k ~ M / 11 (CPU, M = 729, B = 8)
@@ -59,9 +62,17 @@ def _incremental_or_gram(normed: Tensor, weight: Tensor, first: Tensor, k: int, 
     return torch.stack(picks, dim=1)
 
 
+def _rows(x: Tensor, idx: Tensor) -> Tensor:
+    """`x[b, idx[b]]` for contiguous x `(B, M, D)`, idx `(B, n)` -> `(B, n, D)`, by whole-row copies."""
+    b, m, d = x.shape
+    flat = (idx + torch.arange(b, device=x.device)[:, None] * m).reshape(-1)
+    return x.view(b * m, d).index_select(0, flat).view(b, idx.shape[1], d)
+
+
 def _lazy(normed: Tensor, weight: Tensor, first: Tensor, k: int) -> Tensor:
     b, m, d = normed.shape
     dev = normed.device
+    normed = normed.contiguous()
     rows = torch.arange(b, device=dev)
     picks = torch.empty(b, k, dtype=torch.long, device=dev)
     picks[:, 0] = first
@@ -71,36 +82,83 @@ def _lazy(normed: Tensor, weight: Tensor, first: Tensor, k: int) -> Tensor:
     taken[rows, first] = True
     max_sim = unit_cosine(normed, picked[:, :1]).squeeze(-1)  # (B, M), covers 1 pick
     seen = torch.ones(b, m, dtype=torch.long, device=dev)  # how many picks max_sim covers
-    neg_inf = torch.tensor(float("-inf"), dtype=weight.dtype, device=dev)
+    neg_inf = float("-inf")
+    bound = (weight * (1.0 - max_sim)).masked_fill_(taken, neg_inf)  # exact where seen == t, else an upper bound
     for t in range(1, k):
-        bound = torch.where(taken, neg_inf, weight * (1.0 - max_sim))
         j = bound.argmax(dim=-1)  # refresh the leader: its bound becomes its exact score
         lo = int(seen[rows, j].min())
         if lo < t:
             s = unit_cosine(picked[:, lo:t], normed[rows, j].unsqueeze(1)).squeeze(-1).amax(dim=-1)
-            max_sim[rows, j] = torch.maximum(max_sim[rows, j], s)
-            seen[rows, j] = t
-        lead = weight[rows, j] * (1.0 - max_sim[rows, j])
-        contender = (bound >= lead[:, None]) & ~taken  # only these can reach the leader's score
-        stale = contender & (seen < t)
+            sim = torch.maximum(max_sim[rows, j], s)
+            max_sim[rows, j], seen[rows, j] = sim, t
+            bound[rows, j] = weight[rows, j] * (1.0 - sim)
+        lead = bound[rows, j]
+        stale = (bound >= lead[:, None]) & (seen < t)  # only bounds reaching the leader's score can win
         n_stale = int(stale.sum(dim=-1).max())
         if 2 * n_stale > m:  # most are stale: bring everyone up to date in one product
             lo = int(seen.min())
             s = unit_cosine(normed, picked[:, lo:t]).amax(dim=-1)
             torch.maximum(max_sim, s, out=max_sim)
             seen.fill_(t)
+            bound = (weight * (1.0 - max_sim)).masked_fill_(taken, neg_inf)
         elif n_stale:
             idx = torch.topk(stale.to(weight.dtype), n_stale, dim=-1).indices  # (B, n), stale first
             lo = int(seen.gather(1, idx).min())
-            cand = torch.gather(normed, 1, idx.unsqueeze(-1).expand(-1, -1, d))
-            s = unit_cosine(cand, picked[:, lo:t]).amax(dim=-1)  # (B, n)
-            max_sim.scatter_(1, idx, torch.maximum(max_sim.gather(1, idx), s))
+            s = unit_cosine(_rows(normed, idx), picked[:, lo:t]).amax(dim=-1)  # (B, n)
+            sim = torch.maximum(max_sim.gather(1, idx), s)
+            max_sim.scatter_(1, idx, sim)
             seen.scatter_(1, idx, t)
-        score = torch.where(contender, weight * (1.0 - max_sim), neg_inf)
-        p = score.argmax(dim=-1)
+            fresh = (weight.gather(1, idx) * (1.0 - sim)).masked_fill_(taken.gather(1, idx), neg_inf)
+            bound.scatter_(1, idx, fresh)
+        p = bound.argmax(dim=-1)  # every bound >= the leader's is exact now; the rest are below it
         picks[:, t] = p
         taken[rows, p] = True
+        bound[rows, p] = neg_inf
         picked[:, t] = normed[rows, p]
+    return picks
+
+
+def _lazy_one(x: Tensor, w: Tensor, first: int, k: int, burst: int = 4) -> Tensor:
+    """Lazy evaluation for one sequence, x `(M, D)`, w `(M,)`: the classic loop (refresh the best
+    stale bound until the best is exact), which needs no pass over all M per refresh. After `burst`
+    refreshes within one pick every bound reaching the refreshed one's score is brought up to date
+    in one product, as in `_lazy`."""
+    m, d = x.shape
+    picks = torch.empty(k, dtype=torch.long, device=x.device)
+    picks[0] = first
+    picked = torch.empty(k, d, dtype=x.dtype, device=x.device)
+    picked[0] = x[first]
+    max_sim = snap_(x @ picked[0])  # (M,), covers 1 pick
+    seen = torch.ones(m, dtype=torch.long, device=x.device)
+    bound = w * (1.0 - max_sim)
+    bound[first] = float("-inf")
+    for t in range(1, k):
+        tries = 0
+        while True:
+            j = int(bound.argmax())
+            lo = int(seen[j])
+            if lo == t:  # exact and no bound above it: the greedy pick
+                break
+            sim = torch.maximum(max_sim[j], snap_(picked[lo:t] @ x[j]).max())
+            max_sim[j], seen[j] = sim, t
+            bound[j] = w[j] * (1.0 - sim)
+            tries += 1
+            if tries == burst:
+                stale = ((bound >= bound[j]) & (seen < t)).nonzero().squeeze(-1)
+                if 2 * stale.numel() > m:  # most are stale: everyone in one product, no row copies
+                    lo = int(seen.min())
+                    torch.maximum(max_sim, snap_(x @ picked[lo:t].T).amax(dim=-1), out=max_sim)
+                    seen.fill_(t)
+                    picked_mask = bound == float("-inf")
+                    bound = (w * (1.0 - max_sim)).masked_fill_(picked_mask, float("-inf"))
+                elif stale.numel():
+                    lo = int(seen[stale].min())
+                    sim = torch.maximum(max_sim[stale], snap_(x.index_select(0, stale) @ picked[lo:t].T).amax(dim=-1))
+                    max_sim[stale], seen[stale] = sim, t
+                    bound[stale] = w[stale] * (1.0 - sim)
+        picks[t] = j
+        picked[t] = x[j]
+        bound[j] = float("-inf")
     return picks
 
 
@@ -127,6 +185,8 @@ def greedy_mmr(
         elif k >= _GRAM_MIN_FRACTION * m and b * m * m * normed.element_size() <= _GRAM_MAX_BYTES:
             method = "gram"
     if method == "lazy":
+        if b == 1:
+            return _lazy_one(normed[0], weight[0], int(first[0]), k).unsqueeze(0)
         return _lazy(normed, weight, first, k)
     if method == "gram" and gram is None:
         gram = unit_cosine(normed, normed)

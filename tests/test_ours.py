@@ -153,3 +153,19 @@ def test_inputs_that_require_grad_are_fine(gen):
     f = rand(gen, 300, 16).requires_grad_()
     imp = base_importance(f, f.mean(0))
     assert a_mmr_select(f, imp, 40).tolist() == ref.a_mmr(f.detach().numpy(), imp.detach().numpy(), 40)
+
+
+@pytest.mark.parametrize("burst", [1, 2, 4, 1000])
+@pytest.mark.parametrize("structured", [False, True])
+def test_single_sequence_lazy_loop_matches_reference_on_every_branch(gen, burst, structured):
+    from pruners._common import normalize
+    from pruners._greedy import _lazy_one
+
+    f = rand(gen, 400, 24)
+    if structured:  # clustered features with duplicates: long runs of stale leaders, bulk refreshes
+        f = rand(gen, 400, 2) @ rand(gen, 2, 24) + 0.05 * f + 3.0 * rand(gen, 24)
+        f[200:210] = f[5]
+    f = normalize(f)
+    w = torch.rand(400, generator=gen, dtype=torch.float64)
+    got = _lazy_one(f, w, int(w.argmax()), 150, burst=burst)
+    assert got.tolist() == ref.a_mmr(f.numpy(), w.numpy(), 150)
