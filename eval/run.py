@@ -77,11 +77,12 @@ def run_episode(agent, env, episode: Episode) -> dict:
     Distances to the goal are geodesic where the env has `geodesic(p)`."""
     obs = env.reset(episode)
     agent.reset(episode.instruction)
-    positions, latency, kept, kept_history = [env.position.copy()], [], [], []
+    positions, actions, latency, kept, kept_history = [env.position.copy()], [], [], [], []
     while not env.done:
         start = time.perf_counter()
         action = agent.act(obs)
         latency.append((time.perf_counter() - start) * 1e3)
+        actions.append(int(action))
         kept.append(len(agent.last_call.get("kept_current") or []) or None)
         kept_history.append(len(agent.last_call.get("kept_history") or []) or None)
         obs = env.step(action)
@@ -100,6 +101,7 @@ def run_episode(agent, env, episode: Episode) -> dict:
         "scene_id": episode.scene_id,
         "instruction": episode.instruction,
         **metrics,
+        "actions": actions,
         "latency_ms": latency,
         "kept_current_tokens": kept,
         "kept_history_tokens": kept_history,

@@ -79,3 +79,17 @@ def test_fastdtw_is_exact_on_short_paths_and_an_upper_bound_on_long_ones():
     q, r = np.cumsum(rng.normal(size=(60, 3)), 0), np.cumsum(rng.normal(size=(45, 3)), 0)
     fast, exact = (episode_metrics(q, r, r[-1], True, dtw=d)["dtw"] for d in ("fastdtw", "exact"))
     assert fast >= exact - 1e-9 and fast <= 1.5 * exact
+
+
+def test_never_moves_stops_at_exactly_the_radius_and_backtracks():
+    ref = np.array([[0.0, 0], [2, 0], [5, 0]])
+    goal = np.array([5.0, 0])
+    still = episode_metrics(np.array([[0.0, 0], [0, 0]]), ref, goal, True)  # STOP at once
+    assert still["path_length"] == 0.0 and still["navigation_error"] == 5.0 and still["steps_taken"] == 1
+    assert still["spl"] == 0.0 and still["dtw"] == pytest.approx(0 + 2 + 5)  # Q = [start] vs every reference point
+    at_radius = episode_metrics(np.array([[0.0, 0], [2, 0], [2, 0]]), ref, goal, True)
+    assert at_radius["navigation_error"] == 3.0 and at_radius["success"] == 0.0  # 3.0 m is not < 3.0 m
+    back = episode_metrics(np.array([[0.0, 0], [4, 0], [4.5, 0], [1, 0]]), ref, goal, True)  # passes, returns
+    assert back["oracle_success"] == 1.0 and back["success"] == 0.0 and back["path_length"] == pytest.approx(8.0)
+    ok = episode_metrics(np.array([[0.0, 0], [4, 0], [1, 0], [4, 0]]), ref, goal, True)  # backtracks, succeeds
+    assert ok["success"] == 1.0 and ok["spl"] == pytest.approx(5.0 / 10.0)

@@ -50,6 +50,7 @@ def test_run_writes_records_and_resumes(tmp_path):
     rec = json.loads(lines[0])
     assert rec["episode_id"] == "1" and rec["instruction"].startswith("Exit the bedroom")
     assert len(rec["latency_ms"]) == rec["steps_taken"] and {"ndtw", "spl", "oracle_success"} <= set(rec)
+    assert len(rec["actions"]) == rec["steps_taken"] and set(rec["actions"]) <= {0, 1, 2, 3}
     assert (tmp_path / "config.yaml").is_file()
     again = evaluate(config("pruner=ours", "ratio=0.9", "limit=4", "model.max_new_tokens=4"), tmp_path)
     assert again["episodes"] == 4 and len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 4

@@ -103,24 +103,6 @@ def test_health_names_model_pruner_ratio_device(server):
     )
 
 
-class Recorder:
-    """An agent that remembers the actions it returned."""
-
-    def __init__(self, agent):
-        self.agent, self.actions = agent, []
-
-    def reset(self, instruction):
-        self.agent.reset(instruction)
-
-    def act(self, obs):
-        self.actions.append(self.agent.act(obs))
-        return self.actions[-1]
-
-    @property
-    def last_call(self):
-        return self.agent.last_call
-
-
 def test_miniworld_episode_through_server_equals_run_episode(server):
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
 
@@ -131,14 +113,13 @@ def test_miniworld_episode_through_server_equals_run_episode(server):
         env.reset(episode)
     except Exception as err:  # no EGL / miniworld on this machine
         pytest.skip(f"MiniWorld cannot render here: {err}")
-    ref = Recorder(build_agent(cfg))
-    record = run_episode(ref, env, episode)
+    record = run_episode(build_agent(cfg), env, episode)
     robot = robot_client.EnvRobot(env, episode)
     out = robot_client.drive(
         str(client.base_url), episode.instruction, robot, mode="step", prefetch=0, echo=lambda *a: None
     )
-    assert len(ref.actions) == 40 and ref.actions[:3] == [2, 2, 1]  # crosses the 32-step window
-    assert out["actions"] == ref.actions
+    assert len(record["actions"]) == 40 and record["actions"][:3] == [2, 2, 1]  # crosses the 32-step window
+    assert out["actions"] == record["actions"]
     assert robot.metrics()["path_length"] == pytest.approx(record["path_length"])
     called = [r for r in out["responses"] if r["model_called"]]
     assert 1 < len(called) < 40 and {r["kept_current"] for r in called} == {72} == set(record["kept_current_tokens"])
