@@ -50,3 +50,23 @@ def test_expert_chunk_matches_the_expert_and_restores_the_agent():
         done.append(env.expert_action())
         env.step(done[-1])
     assert done == chunk and len(chunk) == 4 or chunk[-1] == 0
+
+
+def test_patch_change_and_the_oracle_keep_the_goal_patches():
+    from pruners import TokenBatch
+    from tools.zoo_sanity import OraclePruner, patch_change
+
+    a = np.zeros((16, 16, 3), dtype=np.uint8)
+    b = a.copy()
+    b[0:4, 4:8] = 10  # patch (0, 1) of a 4 x 4 grid
+    b[12:16, 12:16, 0] = 200  # patch (3, 3)
+    change = patch_change(a, b, 4)
+    assert change[1] == 16 * 10 * 3 and change[15] == 16 * 200 and change.sum() == change[1] + change[15]
+    with pytest.raises(ValueError, match="patch grid"):
+        patch_change(a, b, 5)
+    flat = np.zeros(16)
+    oracle = OraclePruner([change, flat, change], keep=2)
+    oracle.frames = (2, [0, 1])
+    sel = oracle.select(TokenBatch(torch.zeros(1, 16, 4), history=torch.zeros(1, 2, 16, 4)))
+    assert sel.current.tolist() == [[1, 15]]
+    assert sel.history.tolist() == [[1, 15, 16 + 0, 16 + 1]]  # frame 1 changes nowhere: lowest indices

@@ -1,0 +1,155 @@
+"""Is the zoo agent a benchmark that can rank pruners? SR on held-out episodes when the agent sees
+everything, nothing (black frames), a random 10 % of the tokens, or an oracle's 10 % (the patches that
+change most when the goal object is removed from the scene, rendered both ways).
+
+    python tools/zoo_sanity.py zoo/streamvln_zoo_miniworld --style goal --episodes 100
+
+The oracle must beat random by >= 10 SR points before the agent is used to compare pruners.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
+from eval.metrics import aggregate  # noqa: E402
+from eval.run import run_episode  # noqa: E402
+from models.streamvln import StreamVLN  # noqa: E402
+from pruners import Pruner, Selection, TokenBatch, build_pruner  # noqa: E402
+from pruners._common import topk_lowest_index  # noqa: E402
+
+
+def patch_change(with_goal: np.ndarray, without: np.ndarray, grid: int) -> np.ndarray:
+    """Summed absolute pixel change per patch of a `grid x grid` split (row-major), `(grid * grid,)`."""
+    diff = np.abs(with_goal.astype(np.int32) - without.astype(np.int32)).sum(-1)  # (H, W)
+    h, w = diff.shape
+    if h % grid or w % grid:
+        raise ValueError(f"frame {h}x{w} does not split into a {grid}x{grid} patch grid")
+    return diff.reshape(grid, h // grid, grid, w // grid).sum(axis=(1, 3)).reshape(-1).astype(np.float64)
+
+
+class OraclePruner(Pruner):
+    """Keeps, in every frame, the `k` patches whose pixels change most without the goal object (ties
+    to the lowest index); `frames` (current index, history indices) is set by the driver per call."""
+
+    name = "oracle"
+
+    def __init__(self, changes: list[np.ndarray], **kwargs):
+        super().__init__(**kwargs)
+        self.changes, self.frames = changes, (0, [])
+
+    def _top(self, frame: int, k: int) -> torch.Tensor:
+        return topk_lowest_index(torch.as_tensor(self.changes[frame]), k).sort().values
+
+    def _select(self, batch: TokenBatch) -> Selection:
+        n = batch.features.shape[1]
+        k = self.keep_for(n)
+        current, history = self.frames
+        cur = self._top(current, k)[None]
+        hist = None
+        if batch.history is not None:
+            hist = torch.cat([self._top(f, k) + i * n for i, f in enumerate(history)])[None]
+        return Selection(current=cur, history=hist)
+
+
+class GoalRemoved:
+    """Renders the env's current view without the entity nearest to the episode's goal."""
+
+    def __init__(self, env: MiniWorldVLN):
+        self.env = env
+
+    def __call__(self) -> np.ndarray:
+        world, goal = self.env.world, self.env.goal
+        ents = [e for e in world.entities if e is not world.agent and hasattr(e, "radius") and e.radius > 0]
+        target = min(ents, key=lambda e: float(np.hypot(e.pos[0] - goal[0], e.pos[2] - goal[2])))
+        world.entities.remove(target)
+        try:
+            return world.render_obs()
+        finally:
+            world.entities.append(target)
+
+
+class Observed:
+    """Env wrapper for one mode: blanks frames (`blind`) or records each frame's oracle patch changes."""
+
+    def __init__(self, env: MiniWorldVLN, mode: str, changes: list, grid: int):
+        self.env, self.mode, self.changes, self.grid = env, mode, changes, grid
+        self.without = GoalRemoved(env)
+
+    def _see(self, obs: np.ndarray) -> np.ndarray:
+        if self.mode == "oracle":
+            self.changes.append(patch_change(obs, self.without(), self.grid))
+        return np.zeros_like(obs) if self.mode == "blind" else obs
+
+    def reset(self, episode):
+        self.changes.clear()
+        return self._see(self.env.reset(episode))
+
+    def step(self, action):
+        return self._see(self.env.step(action))
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+
+def sanity(checkpoint: str, style: str, episodes: int, ratio: float, success_distance: float, seed: int = 0):
+    model = StreamVLN.from_pretrained(checkpoint, dtype="float32")
+    env = MiniWorldVLN(image_size=model.vision.config.image_size, success_distance=success_distance)
+    eps = load_miniworld("val_unseen", episodes, style)
+    changes: list[np.ndarray] = []
+    oracle = OraclePruner(changes, ratio=ratio)
+    record = model.visual_tokens
+
+    def visual_tokens(current, history):
+        oracle.frames = (current, history)
+        return record(current, history)
+
+    model.visual_tokens = visual_tokens
+    pruners = {
+        "full": build_pruner("none"),
+        "blind": build_pruner("none"),
+        "random": build_pruner("random", ratio=ratio, seed=seed),
+        "oracle": oracle,
+    }
+    out = {}
+    with torch.no_grad():
+        for mode, pruner in pruners.items():
+            model.set_pruner(pruner)
+            wrapped = Observed(env, mode, changes, model.grid)
+            out[mode] = aggregate([run_episode(model, wrapped, e) for e in eps])
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--style", default="goal", choices=["goal", "r2r", "rxr"])
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--ratio", type=float, default=0.9)
+    ap.add_argument("--success-distance", type=float, default=1.0)
+    ap.add_argument("--out", default=None, help="write the results as JSON here")
+    args = ap.parse_args()
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
+    res = sanity(args.checkpoint, args.style, args.episodes, args.ratio, args.success_distance)
+    print("| mode | SR | SPL | OS | NE |\n|---|---|---|---|---|")
+    for mode, m in res.items():
+        sr, spl, os_, ne = m["success"], m["spl"], m["oracle_success"], m["navigation_error"]
+        print(f"| {mode} | {sr:.1f} | {spl:.1f} | {os_:.1f} | {ne:.2f} |")
+    gap = res["oracle"]["success"] - res["random"]["success"]
+    print(f"oracle - random: {gap:+.1f} SR points ({'passes' if gap >= 10 else 'fails'} the >= 10 check)")
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()
