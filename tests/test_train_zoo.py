@@ -22,10 +22,10 @@ def test_fitting_two_calls_makes_the_agent_execute_them():
     frames = rng.integers(0, 256, (9, 112, 112, 3), dtype=np.uint8)
     ro = Rollout("go to the red box and stop.", frames, [(0, [1, 1, 2, 3]), (4, [3, 3, 1, 0])])
     m = StreamVLN.from_preset("zoo_miniworld", seed=1)
-    before = float(batch_loss(m, [(ro, 0, [1, 1, 2, 3]), (ro, 4, [3, 3, 1, 0])]))
+    before = batch_loss(m, [(ro, 0, [1, 1, 2, 3]), (ro, 4, [3, 3, 1, 0])]).item()
     cfg = OmegaConf.create({"batch_size": 2, "lr": 3e-3, "weight_decay": 0.0})
     fit(m, [ro], 60, cfg, np.random.default_rng(0), lambda row: None, deadline=float("inf"))
-    after = float(batch_loss(m, [(ro, 0, [1, 1, 2, 3]), (ro, 4, [3, 3, 1, 0])]))
+    after = batch_loss(m, [(ro, 0, [1, 1, 2, 3]), (ro, 4, [3, 3, 1, 0])]).item()
     assert after < 0.05 * before
     m.reset(ro.instruction)
     assert [m.act(f) for f in frames[:8]] == [1, 1, 2, 3, 3, 3, 1, 0]
