@@ -29,7 +29,6 @@ from models.frames import FrameCache
 
 ACTION_NAMES = ("STOP", "FORWARD", "LEFT", "RIGHT")  # VLN-CE ids 0, 1, 2, 3
 MODES = ("chunk", "step")
-EPISODE_ATTRS = ("instruction", "step_id", "queue", "frames", "win", "last_call", "last_logits")
 BACKEND_API = ("reset", "act", "frames", "runner", "queue", "last_call")
 MAX_SIDE = 4096
 
@@ -104,8 +103,8 @@ class StepResult:
 
 
 class EpisodeState:
-    """One episode's backend attributes (`EPISODE_ATTRS`, those it lacks recorded as absent) and
-    the LLM runner's next position."""
+    """One episode's backend attributes (the backend's `EPISODE_STATE`, those it lacks recorded as
+    absent) and the LLM runner's next position."""
 
     def __init__(self, values: dict[str, Any], position: int):
         self.values, self.position = values, position
@@ -121,11 +120,12 @@ class EpisodeState:
     @classmethod
     def capture(cls, backend) -> "EpisodeState":
         return cls(
-            {k: backend.__dict__[k] for k in EPISODE_ATTRS if k in backend.__dict__}, backend.runner.next_position
+            {k: backend.__dict__[k] for k in backend.EPISODE_STATE if k in backend.__dict__},
+            backend.runner.next_position,
         )
 
     def restore(self, backend) -> None:
-        for k in EPISODE_ATTRS:
+        for k in backend.EPISODE_STATE:
             if k in self.values:
                 setattr(backend, k, self.values[k])
             else:

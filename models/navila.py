@@ -147,6 +147,10 @@ class DownsampleProjector(nn.Module):
 class NaVILA(nn.Module):
     """The NaVILA agent: `reset(instruction)` then `act(rgb) -> action id` every step."""
 
+    # the attributes one episode owns (with `runner.next_position`): what a server swaps per session
+    EPISODE_STATE = ("instruction", "queue", "frames", "last_call", "last_logits")
+    MODEL_CACHES = ("_black_tokens",)  # the same for every episode: a black padding frame's features
+
     def __init__(
         self,
         vision_config: SiglipVisionConfig,

@@ -159,6 +159,9 @@ class Window:
 class StreamVLN(nn.Module):
     """The StreamVLN agent: `reset(instruction)` then `act(rgb) -> action id` every step."""
 
+    # the attributes one episode owns (with `runner.next_position`): what a server swaps per session
+    EPISODE_STATE = ("instruction", "step_id", "queue", "frames", "win", "last_call", "last_logits")
+
     def __init__(
         self,
         vision_config: SiglipVisionConfig,
