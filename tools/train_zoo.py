@@ -146,6 +146,8 @@ def fit(model, data: list[Rollout], epochs: float, cfg, rng, log, deadline: floa
         opt.step()
         sched.step()
         log({"loss": loss.item(), "lr": sched.get_last_lr()[0]})
+        if step % 50 == 0 or step == steps - 1:
+            print(f"  step {step + 1}/{steps} loss {loss.item():.3f}", flush=True)
     model.eval()
 
 
@@ -178,6 +180,9 @@ def train(cfg: DictConfig, out: Path) -> dict:
             fit(model, data, cfg.bc_epochs, cfg, rng, log, deadline)
             held_out = load_miniworld("val_unseen", int(cfg.eval_episodes), stage.style)
             rounds = [evaluate(model, env, held_out)]
+            print(
+                f"{stage.style}: behaviour cloning on {len(data)} episodes, SR {rounds[-1]['success']:.1f}", flush=True
+            )
             for _ in range(int(cfg.dagger_rounds)):
                 if time.time() > deadline:
                     break
@@ -188,6 +193,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
                 ]
                 fit(model, data, cfg.dagger_epochs, cfg, rng, log, deadline)
                 rounds.append(evaluate(model, env, held_out))
+                print(f"{stage.style}: DAgger round {len(rounds) - 1}, SR {rounds[-1]['success']:.1f}", flush=True)
             report["stages"].append({"style": stage.style, "samples": sum(len(r.calls) for r in data), "eval": rounds})
             log({f"{stage.style}/sr": rounds[-1]["success"], f"{stage.style}/spl": rounds[-1]["spl"]})
             history.append(rounds[-1])
