@@ -101,9 +101,18 @@ class Observed:
         return getattr(self.env, name)
 
 
-def sanity(checkpoint: str, style: str, episodes: int, ratio: float, success_distance: float, seed: int = 0):
+def sanity(
+    checkpoint: str,
+    style: str,
+    episodes: int,
+    ratio: float,
+    success_distance: float,
+    max_steps: int = 200,
+    seed: int = 0,
+):
     model = StreamVLN.from_pretrained(checkpoint, dtype="float32")
-    env = MiniWorldVLN(image_size=model.vision.config.image_size, success_distance=success_distance)
+    size = model.vision.config.image_size
+    env = MiniWorldVLN(image_size=size, success_distance=success_distance, max_steps=max_steps)
     eps = load_miniworld("val_unseen", episodes, style)
     changes: list[np.ndarray] = []
     oracle = OraclePruner(changes, ratio=ratio)
@@ -136,11 +145,12 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--ratio", type=float, default=0.9)
     ap.add_argument("--success-distance", type=float, default=1.0)
+    ap.add_argument("--max-steps", type=int, default=200, help="per episode (an agent that never stops costs 500)")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args()
     if args.episodes < 1:
         raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
-    res = sanity(args.checkpoint, args.style, args.episodes, args.ratio, args.success_distance)
+    res = sanity(args.checkpoint, args.style, args.episodes, args.ratio, args.success_distance, args.max_steps)
     print("| mode | SR | SPL | OS | NE |\n|---|---|---|---|---|")
     for mode, m in res.items():
         sr, spl, os_, ne = m["success"], m["spl"], m["oracle_success"], m["navigation_error"]
