@@ -11,6 +11,7 @@ import json
 import os
 from pathlib import Path
 
+import torch
 import torch.distributed as dist
 
 from .records import RunLog
@@ -35,14 +36,10 @@ def init(world: int, backend: str | None = None) -> bool:
     """Join the process group when running under torchrun; returns whether this call created it."""
     if world == 1 or dist.is_initialized():
         return False
-    dist.init_process_group(backend or ("nccl" if os.environ.get("LOCAL_RANK") and _cuda() else "gloo"))
+    dist.init_process_group(
+        backend or ("nccl" if os.environ.get("LOCAL_RANK") and torch.cuda.is_available() else "gloo")
+    )
     return True
-
-
-def _cuda() -> bool:
-    import torch
-
-    return torch.cuda.is_available()
 
 
 def barrier() -> None:

@@ -161,7 +161,8 @@ def train(cfg: DictConfig, out: Path) -> dict:
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(int(cfg.threads))
     rng = np.random.default_rng(cfg.seed)
-    deadline = time.time() + 60 * float(cfg.max_minutes)
+    start = time.time()
+    deadline = start + 60 * float(cfg.max_minutes)
     model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed)
     size = model.vision.config.image_size
     env = MiniWorldVLN(image_size=size, success_distance=float(cfg.success_distance))
@@ -203,9 +204,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
     from tools.make_tiny_checkpoint import save_streamvln
 
     save_streamvln(model, out, tower=f"stprune/siglip-{cfg.preset}")
-    report.update(
-        minutes=(time.time() - (deadline - 60 * float(cfg.max_minutes))) / 60, config=OmegaConf.to_container(cfg)
-    )
+    report.update(minutes=(time.time() - start) / 60, config=OmegaConf.to_container(cfg))
     (out / "train.json").write_text(json.dumps(report, indent=2))
     return report
 
