@@ -13,6 +13,7 @@ serve:
   max_steps: 500        # actions per session (VLN-CE's limit)
   max_body_mb: 16
   image_size: null      # [H, W] every frame must have; null: the session's first frame fixes it
+  model_thread: true    # run steps off the event loop (/health answers during one); false: inline, one thread hop less
   log_level: info
 
 hydra:

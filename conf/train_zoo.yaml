@@ -3,15 +3,15 @@ preset: zoo_miniworld
 seed: 0
 out: zoo/streamvln_zoo_miniworld
 stages:                    # curriculum, in order: episodes from the train split of each style
-  - {style: goal, episodes: 600}
-  - {style: r2r, episodes: 600}
+  - {style: goal, episodes: 800}
 chunk: 4                   # expert actions per call (StreamVLN decodes 4)
-max_steps: 200             # per training rollout
+teacher_stop: 0.5          # the teacher stops this close to the goal (inside success_distance)
+max_steps: 120             # per training rollout and held-out check (the teacher needs ~26 on goal episodes)
 success_distance: 1.0      # for the held-out checks during training (goal episodes are 3-6 m)
-bc_epochs: 3
-dagger_rounds: 2
+bc_epochs: 2               # passes over the expert rollouts
+dagger_rounds: 4
 dagger_episodes: 300
-dagger_epochs: 1
+dagger_steps: 1000         # updates per DAgger round, on the union of all rollouts so far
 beta: 0.3                  # expert's share of executed actions in DAgger rollouts
 batch_size: 32
 lr: 2.0e-3

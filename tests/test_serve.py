@@ -340,3 +340,16 @@ def test_streaming_agent_names_the_bad_argument(server):
     with pytest.raises(FrameError, match="rgb must be 8 x 8 .H x W. in this session, got 9 x 8"):
         agent.step(np.zeros((9, 8, 3), np.uint8))
     assert agent.steps == 0 and not agent.done
+
+
+def test_inline_steps_equal_worker_thread_steps(server):
+    client, _, sessions = server
+    app = serve.create_app(sessions.backend, serve.ServeOptions(model_thread=False), {"model": "streamvln"})
+    with serve.ServerThread(app) as url, httpx.Client(base_url=url, timeout=30) as inline:
+        a, b = new_session(client), new_session(inline)
+        for rgb in frames(3, 5):
+            threaded, direct = step(client, a, rgb), step(inline, b, rgb)
+            assert summary(threaded) == summary(direct)
+            if threaded["done"]:
+                break
+        assert inline.get("/health").json()["sessions"] == 1

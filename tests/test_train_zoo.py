@@ -6,7 +6,7 @@ import torch
 from omegaconf import OmegaConf
 
 from models.streamvln import StreamVLN, parse_actions
-from tools.train_zoo import Rollout, batch_loss, expert_chunk, fit, target_ids
+from tools.train_zoo import Rollout, Teacher, batch_loss, fit, target_ids
 
 
 def test_target_tokens_parse_back_to_the_chunk():
@@ -31,7 +31,7 @@ def test_fitting_two_calls_makes_the_agent_execute_them():
     assert [m.act(f) for f in frames[:8]] == [1, 1, 2, 3, 3, 3, 1, 0]
 
 
-def test_expert_chunk_matches_the_expert_and_restores_the_agent():
+def _goal_env():
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
 
     try:
@@ -40,16 +40,51 @@ def test_expert_chunk_matches_the_expert_and_restores_the_agent():
         env.reset(episode)
     except Exception as err:  # no EGL / miniworld on this machine
         pytest.skip(f"MiniWorld cannot render here: {err}")
+    return env, episode
+
+
+def test_teacher_chunk_is_what_the_teacher_then_does_and_restores_the_agent():
+    env, _ = _goal_env()
+    teacher = Teacher(env, search=True, stop=0.5)
     for _ in range(3):
-        env.step(env.expert_action())
-    pos, heading = env.position.copy(), env.world.agent.dir
-    chunk = expert_chunk(env, 4)
-    assert np.array_equal(env.position, pos) and env.world.agent.dir == heading
+        teacher.observe()
+        env.step(teacher.action())
+    pos, heading, seen = env.position.copy(), env.world.agent.dir, teacher.seen
+    chunk = teacher.chunk(4)
+    assert np.array_equal(env.position, pos) and env.world.agent.dir == heading and teacher.seen == seen
     done = []
     for _ in range(len(chunk)):
-        done.append(env.expert_action())
+        teacher.observe()
+        done.append(teacher.action())
         env.step(done[-1])
-    assert done == chunk and len(chunk) == 4 or chunk[-1] == 0
+    assert done == chunk and (len(chunk) == 4 or chunk[-1] == 0)
+
+
+def test_teacher_searches_left_until_the_goal_is_seen_then_stops_inside_its_radius():
+    import math
+
+    from eval.envs.miniworld import _goal_point
+
+    env, episode = _goal_env()
+    teacher = Teacher(env, search=True, stop=0.5)
+    lm = teacher.landmark
+    assert np.allclose(_goal_point(env.expert_grid, env.house, lm), episode.goal)
+    agent = env.world.agent
+    agent.dir = math.atan2(-(lm.z - agent.pos[2]), lm.x - agent.pos[0]) + math.pi  # facing away
+    teacher.seen = False
+    turns = 0
+    while not (teacher.observe() or teacher.seen):
+        assert teacher.action() == 2
+        env.step(2)
+        turns += 1
+    assert 5 <= turns <= 12 and teacher.visible()
+    for _ in range(200):
+        teacher.observe()
+        action = teacher.action()
+        if action == 0:
+            break
+        env.step(action)
+    assert action == 0 and env.geodesic(env.position) < 0.5
 
 
 def test_patch_change_and_the_oracle_keep_the_goal_patches():

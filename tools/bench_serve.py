@@ -54,11 +54,12 @@ def record_frames(n: int, source: str, size: int) -> list[np.ndarray]:
     return out
 
 
-def config(pruner: str, ratio: float, seed: int):
+def config(pruner: str, ratio: float, seed: int, model_thread: bool = True):
     from hydra import compose, initialize_config_dir
 
+    overrides = [f"pruner={pruner}", f"ratio={ratio}", f"seed={seed}", f"serve.model_thread={model_thread}"]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose(config_name="serve", overrides=[f"pruner={pruner}", f"ratio={ratio}", f"seed={seed}"])
+        return compose(config_name="serve", overrides=overrides)
 
 
 def lockstep_pass(backend, client: httpx.Client, frames: list[np.ndarray], bodies: list[bytes], flip: int):
@@ -89,7 +90,7 @@ def lockstep_pass(backend, client: httpx.Client, frames: list[np.ndarray], bodie
 
 
 def bench(pruner: str, args, frames: list[np.ndarray], bodies: list[bytes]) -> dict:
-    app, _ = build_app(config(pruner, args.ratio, args.seed))
+    app, _ = build_app(config(pruner, args.ratio, args.seed, not args.inline))
     backend = app.state.sessions.backend
     with ServerThread(app) as url, httpx.Client(base_url=url, timeout=120) as client:
         lockstep_pass(backend, client, frames[: args.warmup], bodies[: args.warmup], 0)
@@ -139,6 +140,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--image-size", type=int, default=224)
     p.add_argument("--format", choices=["png", "jpeg"], default="png", help="frame encoding on the wire")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    p.add_argument("--inline", action="store_true", help="serve.model_thread=false: steps run on the event loop")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     frames = record_frames(args.requests, args.frames, args.image_size)
@@ -149,6 +151,7 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"tiny StreamVLN, chunk mode, {args.requests} requests x {args.repeats} passes, {args.frames} frames "
         f"{args.image_size}x{args.image_size} {args.format.upper()} ({kib:.0f} KiB), "
+        f"steps {'inline on the event loop' if args.inline else 'on a worker thread'}, "
         f"torch {torch.__version__} with {args.threads} thread(s), {platform.processor() or platform.machine()}\n"
     )
     print("| " + " | ".join(c[1] for c in COLUMNS) + " |")

@@ -64,6 +64,7 @@ class ServeOptions:
     max_steps: int = 500
     max_body_mb: float = 16.0
     image_size: tuple[int, int] | None = None
+    model_thread: bool = True
     log_level: str = "info"
 
     def __post_init__(self):
@@ -295,7 +296,8 @@ def create_app(backend, options: ServeOptions, info: dict | None = None):
         session = sessions.get(sid)
         try:
             body = await read_body(request)
-            result = await run_in_threadpool(run_step, sid, session, request.headers.get("content-type", ""), body)
+            args = (sid, session, request.headers.get("content-type", ""), body)
+            result = await run_in_threadpool(run_step, *args) if options.model_thread else run_step(*args)
         finally:
             sessions.release(session)
         return JSONResponse({**result, "server_ms": (time.perf_counter() - start) * 1e3})

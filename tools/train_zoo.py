@@ -11,7 +11,10 @@ trained agent runs through the same code path, and every pruner, as any backend)
 stages in order (e.g. single-room object goals, then R2R-like episodes); after behaviour cloning on
 expert rollouts, each DAgger round rolls the current agent out (the expert's action executed with
 probability `beta`), labels the visited call states with the expert's chunk and retrains on the
-union. Deterministic from `seed`; writes the checkpoint (StreamVLN release layout) and `train.json`
+union; one cosine learning-rate cycle spans a stage's behaviour cloning and DAgger updates.
+The teacher (`Teacher`) is the shortest-path expert made imitable: it stops well inside the success
+radius and, on object goals, searches by turning left until the goal object has been in view.
+Deterministic from `seed`; writes the checkpoint (StreamVLN release layout) and `train.json`
 to `out`, curves to wandb (offline).
 """
 
@@ -32,7 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
+from eval.envs.miniworld import Landmark, MiniWorldVLN, _goal_point, load_miniworld  # noqa: E402
 from eval.metrics import aggregate  # noqa: E402
 from eval.run import run_episode  # noqa: E402
 from models.streamvln import ACTIONS, StreamVLN, history_indices  # noqa: E402
@@ -51,44 +54,86 @@ class Rollout:
     calls: list[tuple[int, list[int]]] = field(default_factory=list)  # (step, expert chunk)
 
 
-def expert_chunk(env: MiniWorldVLN, n: int) -> list[int]:
-    """The expert's next `n` actions from the env's current state (simulated with the env's own
-    collision rules, then the agent is put back); ends at its STOP."""
-    agent = env.world.agent
-    pos, heading = agent.pos.copy(), agent.dir
-    out: list[int] = []
-    try:
-        for _ in range(n):
-            out.append(env.expert_action())
-            if out[-1] == 0:
-                break
-            env._move(out[-1])
-    finally:
-        agent.pos, agent.dir = pos, heading
-    return out
+FOV = math.radians(60.0)  # MiniWorld's camera (cam_fov_y; the frames are square)
 
 
-def rollout(
-    env, episode, model: StreamVLN | None, beta: float, rng, chunk: int, max_steps: int, window: int
-) -> Rollout:
-    """Run one episode, executing the expert's action with probability `beta` (always without a
-    model) and the model's otherwise; label every `window`-th step (the model's calls) with
-    `expert_chunk`."""
+def goal_landmark(env: MiniWorldVLN) -> Landmark:
+    """The landmark whose goal point (`_goal_point`, as the episode generator placed it) is the goal."""
+    points = [_goal_point(env.expert_grid, env.house, lm) for lm in env.house.landmarks]
+    return env.house.landmarks[int(np.argmin([np.linalg.norm(p - env.goal) for p in points]))]
+
+
+class Teacher:
+    """The expert the agent imitates: the shortest-path follower with STOP within `stop` m (inside
+    the success radius, so a learner that stops a step early still succeeds) and, with `search`,
+    a visual search first: turn left until the goal landmark has been in view (its centre within
+    the middle 50 degrees of the 60-degree field), since the shortest way round is invisible to a
+    learner that has not seen the object yet."""
+
+    def __init__(self, env: MiniWorldVLN, search: bool, stop: float):
+        self.env, self.stop = env, stop
+        self.landmark = goal_landmark(env) if search else None
+        self.seen = not search
+
+    def visible(self) -> bool:
+        agent = self.env.world.agent
+        want = math.atan2(-(self.landmark.z - agent.pos[2]), self.landmark.x - agent.pos[0])
+        return abs((want - agent.dir + math.pi) % (2 * math.pi) - math.pi) < FOV / 2 - math.radians(5.0)
+
+    def observe(self) -> None:
+        """Update what has been seen from the agent's current pose (after every executed step)."""
+        self.seen = self.seen or self.visible()
+
+    def action(self) -> int:
+        return self.env.expert_action(self.stop) if self.seen else 2
+
+    def chunk(self, n: int) -> list[int]:
+        """The next `n` actions from the current state (simulated with the env's own collision rules,
+        then the agent is put back); ends at STOP."""
+        agent = self.env.world.agent
+        pos, heading, seen = agent.pos.copy(), agent.dir, self.seen
+        out: list[int] = []
+        try:
+            for _ in range(n):
+                self.observe()
+                out.append(self.action())
+                if out[-1] == 0:
+                    break
+                self.env._move(out[-1])
+        finally:
+            agent.pos, agent.dir, self.seen = pos, heading, seen
+        return out
+
+
+def rollout(env, episode, model: StreamVLN | None, beta: float, rng, cfg, search: bool) -> Rollout:
+    """Run one episode, executing the teacher's action with probability `beta` (always without a
+    model) and the model's otherwise; label every visited step with the teacher's next `cfg.chunk`
+    actions (each a possible call state: the agent calls the model every `window` steps)."""
     obs = env.reset(episode)
+    teacher = Teacher(env, search, float(cfg.teacher_stop))
     frames, calls = [obs], []
     if model is not None:
         model.reset(episode.instruction)
-    for t in range(max_steps):
+    for t in range(int(cfg.max_steps)):
         if env.done:
             break
-        if t % window == 0:
-            calls.append((t, expert_chunk(env, chunk)))
+        teacher.observe()
+        calls.append((t, teacher.chunk(int(cfg.chunk))))
         agent_action = model.act(obs) if model is not None else None
-        expert = env.expert_action()
+        expert = calls[-1][1][0]
         action = expert if agent_action is None or rng.random() < beta else agent_action
         obs = env.step(action)
         frames.append(obs)
     return Rollout(episode.instruction, np.stack(frames), calls)
+
+
+def memory_frames(t: int, n: int, window: int) -> list[int]:
+    """The memory frames of a call at step `t`: the agent's own (`history_indices`) at its call steps
+    (multiples of `window`); at the other labelled steps `n` evenly spaced earlier frames, as a call
+    there would get them (fewer in the first steps)."""
+    if t % window == 0:
+        return history_indices(t, n)
+    return sorted({int(i) for i in np.linspace(0, t, min(n, t), endpoint=False)})
 
 
 def target_ids(model: StreamVLN, chunk: list[int]) -> list[int]:
@@ -98,10 +143,7 @@ def target_ids(model: StreamVLN, chunk: list[int]) -> list[int]:
 
 def batch_loss(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]]) -> torch.Tensor:
     """Mean next-token loss on the target tokens of a batch of calls (memory + current frame)."""
-    frame_lists = []
-    for ro, t, _ in items:
-        hist = history_indices(t, model.num_history)
-        frame_lists.append((hist, t))
+    frame_lists = [(memory_frames(t, model.num_history, model.window_size), t) for _, t, _ in items]
     pixels = to_pixels([ro.frames[i] for (ro, _, _), (hist, t) in zip(items, frame_lists) for i in [*hist, t]])
     feats, _ = model.vision.encode(pixels.to(model.device))  # (F, N, Dv)
     tokens = model.mm_projector(feats)  # (F, N, H)
@@ -120,16 +162,23 @@ def batch_loss(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]]) ->
     x = torch.stack([F.pad(s, (0, 0, 0, length - s.shape[0])) for s in seqs])  # (B, L, H), right-padded
     y = torch.stack([F.pad(lab, (0, length - lab.shape[0]), value=-100) for lab in labels])
     mask = torch.stack([(torch.arange(length) < s.shape[0]).long() for s in seqs]).to(model.device)
-    logits = model.llm(inputs_embeds=x, attention_mask=mask).logits  # (B, L, V)
-    return F.cross_entropy(logits.flatten(0, 1).float(), y.flatten(), ignore_index=-100)
+    hidden = model.llm.model(inputs_embeds=x, attention_mask=mask).last_hidden_state  # (B, L, H)
+    scored = y != -100  # the head runs on the target positions only
+    logits = model.llm.lm_head(hidden[scored])  # (T, V)
+    return F.cross_entropy(logits.float(), y[scored])
 
 
-def fit(model, data: list[Rollout], epochs: float, cfg, rng, log, deadline: float) -> None:
-    """AdamW with cosine decay over `epochs` passes of the call samples in `data`."""
-    items = [(ro, t, chunk) for ro in data for t, chunk in ro.calls]
-    steps = max(1, int(math.ceil(epochs * len(items) / cfg.batch_size)))
+def optimiser(model, cfg, steps: int):
+    """AdamW with one cosine cycle (5 % warm-up) over `steps` updates."""
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=steps, pct_start=0.05)
+    return opt, torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=steps, pct_start=0.05)
+
+
+def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, optim=None) -> None:
+    """`steps` updates on batches of the call samples in `data` (reshuffled passes), with `optim`
+    (optimiser and schedule, continued across calls) or a fresh `optimiser(model, cfg, steps)`."""
+    items = [(ro, t, chunk) for ro in data for t, chunk in ro.calls]
+    opt, sched = optim or optimiser(model, cfg, steps)
     model.train()
     order = []
     for step in range(steps):
@@ -147,7 +196,7 @@ def fit(model, data: list[Rollout], epochs: float, cfg, rng, log, deadline: floa
         sched.step()
         log({"loss": loss.item(), "lr": sched.get_last_lr()[0]})
         if step % 50 == 0 or step == steps - 1:
-            print(f"  step {step + 1}/{steps} loss {loss.item():.3f}", flush=True)
+            print(f"  step {step + 1}/{steps} loss {loss.item():.3f} lr {sched.get_last_lr()[0]:.2e}", flush=True)
     model.eval()
 
 
@@ -165,7 +214,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
     deadline = start + 60 * float(cfg.max_minutes)
     model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed)
     size = model.vision.config.image_size
-    env = MiniWorldVLN(image_size=size, success_distance=float(cfg.success_distance))
+    env = MiniWorldVLN(image_size=size, success_distance=float(cfg.success_distance), max_steps=int(cfg.max_steps))
     history, logger, step = [], _logger(cfg, out), [0]
 
     def log(row: dict) -> None:
@@ -177,22 +226,23 @@ def train(cfg: DictConfig, out: Path) -> dict:
     try:
         for stage in cfg.stages:
             episodes = load_miniworld("train", int(stage.episodes), stage.style)
-            data = [rollout(env, e, None, 1.0, rng, cfg.chunk, cfg.max_steps, model.window_size) for e in episodes]
-            fit(model, data, cfg.bc_epochs, cfg, rng, log, deadline)
+            search = stage.style == "goal"
+            data = [rollout(env, e, None, 1.0, rng, cfg, search) for e in episodes]
+            bc_steps = math.ceil(float(cfg.bc_epochs) * sum(len(r.calls) for r in data) / int(cfg.batch_size))
+            rounds_steps = [int(cfg.dagger_steps)] * int(cfg.dagger_rounds)
+            optim = optimiser(model, cfg, bc_steps + sum(rounds_steps))  # one schedule for the stage
+            fit(model, data, bc_steps, cfg, rng, log, deadline, optim)
             held_out = load_miniworld("val_unseen", int(cfg.eval_episodes), stage.style)
             rounds = [evaluate(model, env, held_out)]
             print(
                 f"{stage.style}: behaviour cloning on {len(data)} episodes, SR {rounds[-1]['success']:.1f}", flush=True
             )
-            for _ in range(int(cfg.dagger_rounds)):
+            for steps in rounds_steps:
                 if time.time() > deadline:
                     break
                 picks = rng.choice(len(episodes), min(len(episodes), int(cfg.dagger_episodes)), replace=False)
-                data += [
-                    rollout(env, episodes[i], model, cfg.beta, rng, cfg.chunk, cfg.max_steps, model.window_size)
-                    for i in picks
-                ]
-                fit(model, data, cfg.dagger_epochs, cfg, rng, log, deadline)
+                data += [rollout(env, episodes[i], model, cfg.beta, rng, cfg, search) for i in picks]
+                fit(model, data, steps, cfg, rng, log, deadline, optim)
                 rounds.append(evaluate(model, env, held_out))
                 print(f"{stage.style}: DAgger round {len(rounds) - 1}, SR {rounds[-1]['success']:.1f}", flush=True)
             report["stages"].append({"style": stage.style, "samples": sum(len(r.calls) for r in data), "eval": rounds})

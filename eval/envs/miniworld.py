@@ -361,20 +361,31 @@ class MiniWorldVLN(VLNEnv):
     def observe(self) -> np.ndarray:
         return self.world.render_obs()
 
-    def expert_action(self) -> int:
-        """The shortest-path follower's next action (see `expert_step`)."""
+    def expert_action(self, stop: float = 1.0) -> int:
+        """The shortest-path follower's next action, STOP within `stop` m (see `expert_step`)."""
         return expert_step(
-            self.position, self.world.agent.dir, self.expert_grid, self.expert_field, self.geodesic(self.position)
+            self.position,
+            self.world.agent.dir,
+            self.expert_grid,
+            self.expert_field,
+            self.geodesic(self.position),
+            stop=stop,
         )
 
 
 def expert_step(
-    pos: np.ndarray, heading: float, grid: Grid, field: np.ndarray, geodesic: float, lookahead: int = 6
+    pos: np.ndarray,
+    heading: float,
+    grid: Grid,
+    field: np.ndarray,
+    geodesic: float,
+    lookahead: int = 6,
+    stop: float = 1.0,
 ) -> int:
     """Follow the distance field: from the agent's cell (or the nearest cell with the expert's
     clearance) walk `lookahead` cells down its steepest-descent chain and head for that cell
-    (turning when off by more than 7.5 degrees); stop within 1 m of the goal."""
-    if geodesic < 1.0:
+    (turning when off by more than 7.5 degrees); stop within `stop` m of the goal."""
+    if geodesic < stop:
         return 0
     i, j = grid.cell(pos[0], pos[2])
     if not grid.free[i, j]:  # outside the expert's clearance: head back to the nearest cell inside it
