@@ -240,7 +240,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
             for steps in rounds_steps:
                 if time.time() > deadline:
                     break
-                picks = rng.choice(len(episodes), min(len(episodes), int(cfg.dagger_episodes)), replace=False)
+                picks = np.sort(rng.choice(len(episodes), min(len(episodes), int(cfg.dagger_episodes)), replace=False))
                 data += [rollout(env, episodes[i], model, cfg.beta, rng, cfg, search) for i in picks]
                 fit(model, data, steps, cfg, rng, log, deadline, optim)
                 rounds.append(evaluate(model, env, held_out))

@@ -7,6 +7,7 @@ VLN-CE schema with R2R- or RxR-style instructions generated from the expert path
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from dataclasses import dataclass
@@ -41,6 +42,41 @@ COLOURED = ("box", "ball", "key")
 SIZES = np.arange(4.0, 6.5, 0.5)
 GAP, DOOR = 0.2, 1.5
 PLAN = (2, 3)  # rows (z) x columns (x) of room slots
+
+
+@functools.cache
+def _world_class():
+    """The MiniWorld env class that lays out its owner's current `house` on every reset."""
+    mw, entity = _miniworld()
+
+    class World(mw.MiniWorldEnv):
+        def __init__(self, owner: "MiniWorldVLN", **kwargs):
+            self.owner = owner
+            super().__init__(window_width=8, window_height=8, **kwargs)
+
+        def _gen_world(self):
+            house = self.owner.house
+            rooms = [
+                self.add_rect_room(x0, x1, z0, z1, wall_tex=wall, floor_tex=floor)
+                for (x0, x1, z0, z1), wall, floor in zip(house.rooms, house.walls, house.floors)
+            ]
+            for a, b, axis, c in house.doors:
+                span = {"min_z": c - DOOR / 2, "max_z": c + DOOR / 2} if axis == "x" else {}
+                span = span or {"min_x": c - DOOR / 2, "max_x": c + DOOR / 2}
+                self.connect_rooms(rooms[a], rooms[b], **span)
+            for lm in house.landmarks:
+                size = LANDMARKS[lm.kind][0]
+                if lm.kind in COLOURED:
+                    ent = {"box": entity.Box, "ball": entity.Ball, "key": entity.Key}[lm.kind](color=lm.color)
+                else:
+                    ent = entity.MeshEnt(mesh_name=lm.kind, height=size)
+                self.place_entity(ent, pos=np.array([lm.x, 0.0, lm.z]), dir=lm.dir)
+            if self.owner.signs:
+                for pos, facing, text in room_signs(house):
+                    self.entities.append(entity.TextFrame(pos=pos, dir=facing, str=text, height=0.25))
+            self.place_agent(pos=np.array([house.rooms[0][0] + 1.0, 0.0, house.rooms[0][2] + 1.0]), dir=0.0)
+
+    return World
 
 
 def _miniworld():
@@ -296,37 +332,15 @@ class MiniWorldVLN(VLNEnv):
         self.signs = signs
 
     def _build(self, seed: int) -> None:
-        mw, entity = _miniworld()
-        house, signs = make_house(seed), self.signs
-
-        class _World(mw.MiniWorldEnv):
-            def _gen_world(inner):
-                rooms = [
-                    inner.add_rect_room(x0, x1, z0, z1, wall_tex=wall, floor_tex=floor)
-                    for (x0, x1, z0, z1), wall, floor in zip(house.rooms, house.walls, house.floors)
-                ]
-                for a, b, axis, c in house.doors:
-                    span = {"min_z": c - DOOR / 2, "max_z": c + DOOR / 2} if axis == "x" else {}
-                    span = span or {"min_x": c - DOOR / 2, "max_x": c + DOOR / 2}
-                    inner.connect_rooms(rooms[a], rooms[b], **span)
-                for lm in house.landmarks:
-                    size = LANDMARKS[lm.kind][0]
-                    if lm.kind in COLOURED:
-                        ent = {"box": entity.Box, "ball": entity.Ball, "key": entity.Key}[lm.kind](color=lm.color)
-                    else:
-                        ent = entity.MeshEnt(mesh_name=lm.kind, height=size)
-                    inner.place_entity(ent, pos=np.array([lm.x, 0.0, lm.z]), dir=lm.dir)
-                if signs:
-                    for pos, facing, text in room_signs(house):
-                        inner.entities.append(entity.TextFrame(pos=pos, dir=facing, str=text, height=0.25))
-                inner.place_agent(pos=np.array([house.rooms[0][0] + 1.0, 0.0, house.rooms[0][2] + 1.0]), dir=0.0)
-
-        if self.world is not None:
-            self.world.close()
-        self.world = _World(obs_width=self.image_size, obs_height=self.image_size, domain_rand=False)
+        """Make house `seed` the scene. One MiniWorld world serves every house: each new world opens a
+        GL context and frame buffers that MiniWorld never frees (~45 MB per house)."""
+        self.house = make_house(seed)
+        if self.world is None:
+            # the human-view frame buffer is never used: keep it tiny
+            self.world = _world_class()(self, obs_width=self.image_size, obs_height=self.image_size, domain_rand=False)
         self.world.reset(seed=seed)
-        self.house, self.seed = house, seed
-        self.grid, self.expert_grid = Grid(house, AGENT_RADIUS), Grid(house, AGENT_RADIUS + EXPERT_CLEARANCE)
+        self.seed = seed
+        self.grid, self.expert_grid = Grid(self.house, AGENT_RADIUS), Grid(self.house, AGENT_RADIUS + EXPERT_CLEARANCE)
 
     def _start(self, episode: Episode) -> None:
         seed = int(episode.scene_id.rsplit("_", 1)[-1])
