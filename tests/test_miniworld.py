@@ -73,6 +73,24 @@ def test_expert_reaches_the_goal_in_miniworld():
     assert np.mean(wins) == 1.0  # 96 of 96 episodes (3 splits x 2 styles x 16) when checked by hand
 
 
+def test_one_world_serves_every_house_and_renders_as_a_fresh_one():
+    from eval.envs.miniworld import MiniWorldVLN
+
+    try:
+        env = MiniWorldVLN(image_size=32)
+        episodes = load_miniworld("val_unseen", 7)  # three houses
+        first = env.reset(episodes[6])
+    except Exception as err:  # no EGL / miniworld on this machine
+        pytest.skip(f"MiniWorld cannot render here: {err}")
+    world = env.world
+    env.reset(episodes[0])
+    env.step(1)
+    again = env.reset(episodes[6])
+    assert env.world is world and np.array_equal(first, again)
+    fresh = MiniWorldVLN(image_size=32).reset(episodes[3])
+    assert np.array_equal(env.reset(episodes[3]), fresh) and not np.array_equal(fresh, first)
+
+
 def test_houses_have_3_to_6_connected_rooms_and_two_distinct_landmarks_each():
     counts = set()
     for seed in range(60):

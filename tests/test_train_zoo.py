@@ -105,3 +105,17 @@ def test_patch_change_and_the_oracle_keep_the_goal_patches():
     sel = oracle.select(TokenBatch(torch.zeros(1, 16, 4), history=torch.zeros(1, 2, 16, 4)))
     assert sel.current.tolist() == [[1, 15]]
     assert sel.history.tolist() == [[1, 15, 16 + 0, 16 + 1]]  # frame 1 changes nowhere: lowest indices
+
+
+def test_a_batch_scores_each_call_as_it_scores_alone():
+    """Right padding without a mask: every call's loss in a batch equals its loss alone."""
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 256, (12, 112, 112, 3), dtype=np.uint8)
+    ro = Rollout("go to the red box and stop.", frames, [])
+    m = StreamVLN.from_preset("zoo_miniworld", seed=2)
+    items = [(ro, 0, [2, 2, 2, 2]), (ro, 9, [1, 0]), (ro, 2, [3, 1, 1, 1])]  # 0, 4 and 2 memory frames
+    with torch.no_grad():
+        alone = [batch_loss(m, [it]).item() for it in items]
+        tokens = [len(target_ids(m, it[2])) for it in items]
+        together = batch_loss(m, items).item()
+    assert together == pytest.approx(np.dot(alone, tokens) / sum(tokens), rel=1e-5)

@@ -161,8 +161,8 @@ def batch_loss(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]]) ->
     length = max(s.shape[0] for s in seqs)
     x = torch.stack([F.pad(s, (0, 0, 0, length - s.shape[0])) for s in seqs])  # (B, L, H), right-padded
     y = torch.stack([F.pad(lab, (0, length - lab.shape[0]), value=-100) for lab in labels])
-    mask = torch.stack([(torch.arange(length) < s.shape[0]).long() for s in seqs]).to(model.device)
-    hidden = model.llm.model(inputs_embeds=x, attention_mask=mask).last_hidden_state  # (B, L, H)
+    # causal attention never looks right, so right padding needs no mask (and SDPA keeps its fused kernel)
+    hidden = model.llm.model(inputs_embeds=x).last_hidden_state  # (B, L, H)
     scored = y != -100  # the head runs on the target positions only
     logits = model.llm.lm_head(hidden[scored])  # (T, V)
     return F.cross_entropy(logits.float(), y[scored])
