@@ -62,6 +62,7 @@ def build_agent(cfg: DictConfig, device: str | None = None):
     pruner = build_pruner(params.pop("name"), ratio=cfg.ratio, keep=cfg.keep, seed=cfg.seed, **params)
     model = dict(OmegaConf.to_container(cfg.model, resolve=True))
     name, preset, checkpoint = model.pop("name"), model.pop("preset"), model.pop("checkpoint")
+    model = {k: v for k, v in model.items() if v is not None}  # null: the checkpoint's or preset's own
     dtype, device = model.pop("dtype"), device or model.pop("device")
     model.pop("device", None)
     if name not in BACKENDS:

@@ -172,3 +172,16 @@ def test_slurm_launcher_config_composes():
     launcher = cfg.hydra.launcher
     assert launcher._target_.endswith("SlurmLauncher") and launcher.partition == "gpu"
     assert launcher.gpus_per_node == 1 and launcher.name == "stprune_divprune_r0.8"
+
+
+def test_null_backend_settings_take_the_checkpoints_or_presets_own(tmp_path):
+    from eval.run import build_agent
+    from models.streamvln import StreamVLN
+    from tools.make_tiny_checkpoint import save_streamvln
+
+    save_streamvln(StreamVLN.from_preset("zoo_miniworld"), tmp_path, tower="stprune/siglip-zoo_miniworld")
+    from_ckpt = build_agent(config(f"model.checkpoint={tmp_path}", "pruner=none"))
+    zoo, tiny = (build_agent(config(f"model.preset={p}", "pruner=none")) for p in ("zoo_miniworld", "tiny"))
+    assert (from_ckpt.spatial_pool, zoo.spatial_pool, tiny.spatial_pool) == ("none", "none", "bilinear")
+    assert (from_ckpt.window_size, zoo.window_size, tiny.window_size) == (4, 4, 32)
+    assert build_agent(config("model.spatial_pool=none", "pruner=none")).spatial_pool == "none"

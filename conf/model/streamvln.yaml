@@ -4,7 +4,7 @@ preset: tiny          # tiny | small | full (random init, seeded)
 checkpoint: null
 dtype: float32        # float32 | bfloat16 | float16 (checkpoints)
 device: cpu
-spatial_pool: bilinear
+spatial_pool: null    # bilinear | none | null: the checkpoint's (mm_spatial_pool_mode) or the preset's own
 prune_at: pre_projector
 kv_cache: true
 max_new_tokens: 16
