@@ -1,5 +1,7 @@
 """The zoo trainer: expert chunk labels, target tokens, and a loss whose minimiser the agent then executes."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -119,3 +121,31 @@ def test_a_batch_scores_each_call_as_it_scores_alone():
         tokens = [len(target_ids(m, it[2])) for it in items]
         together = batch_loss(m, items).item()
     assert together == pytest.approx(np.dot(alone, tokens) / sum(tokens), rel=1e-5)
+
+
+def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
+    from tools.train_zoo import train
+
+    _goal_env()  # skips without MiniWorld rendering
+    cfg = OmegaConf.load("conf/train_zoo.yaml")
+    cfg.merge_with(
+        {
+            "stages": [{"style": "goal", "episodes": 3}],
+            "bc_epochs": 0.1,
+            "dagger_rounds": 1,
+            "dagger_steps": 1,
+            "dagger_episodes": 2,
+            "eval_episodes": 1,
+            "max_steps": 6,
+            "batch_size": 4,
+            "threads": 1,
+            "tracker": "none",
+        }
+    )
+    del cfg["hydra"]
+    report = train(cfg, tmp_path)
+    saved = json.loads((tmp_path / "train.json").read_text())
+    assert [len(s["eval"]) for s in saved["stages"]] == [2] and saved["stages"] == report["stages"]
+    assert saved["config"]["dagger_steps"] == 1
+    model = StreamVLN.from_pretrained(str(tmp_path), dtype="float32")
+    assert (model.grid, model.window_size) == (8, 4)

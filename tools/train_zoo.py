@@ -207,6 +207,10 @@ def evaluate(model: StreamVLN, env, episodes) -> dict:
 
 
 def train(cfg: DictConfig, out: Path) -> dict:
+    """Run the curriculum; the checkpoint and `train.json` in `out` are rewritten after every held-out
+    check, so an interrupted run keeps its last evaluated model."""
+    from tools.make_tiny_checkpoint import save_streamvln
+
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(int(cfg.threads))
     rng = np.random.default_rng(cfg.seed)
@@ -215,16 +219,26 @@ def train(cfg: DictConfig, out: Path) -> dict:
     model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed)
     size = model.vision.config.image_size
     env = MiniWorldVLN(image_size=size, success_distance=float(cfg.success_distance), max_steps=int(cfg.max_steps))
-    history, logger, step = [], _logger(cfg, out), [0]
+    logger, step = _logger(cfg, out), [0]
+    report = {"stages": [], "config": OmegaConf.to_container(cfg)}
 
     def log(row: dict) -> None:
         step[0] += 1
         if logger is not None:
             logger.log(row, step=step[0])
 
-    report = {"stages": []}
+    def checkpoint(index: int, style: str, rounds: list[dict], data: list[Rollout]) -> None:
+        report["stages"][index:] = [{"style": style, "samples": sum(len(r.calls) for r in data), "eval": rounds}]
+        report["minutes"] = (time.time() - start) / 60
+        save_streamvln(model, out, tower=f"stprune/siglip-{cfg.preset}")
+        (out / "train.json").write_text(json.dumps(report, indent=2))
+        print(
+            f"{style}: round {len(rounds) - 1} SR {rounds[-1]['success']:.1f} ({report['minutes']:.1f} min)", flush=True
+        )
+        log({f"{style}/sr": rounds[-1]["success"], f"{style}/spl": rounds[-1]["spl"]})
+
     try:
-        for stage in cfg.stages:
+        for index, stage in enumerate(cfg.stages):
             episodes = load_miniworld("train", int(stage.episodes), stage.style)
             search = stage.style == "goal"
             data = [rollout(env, e, None, 1.0, rng, cfg, search) for e in episodes]
@@ -233,10 +247,8 @@ def train(cfg: DictConfig, out: Path) -> dict:
             optim = optimiser(model, cfg, bc_steps + sum(rounds_steps))  # one schedule for the stage
             fit(model, data, bc_steps, cfg, rng, log, deadline, optim)
             held_out = load_miniworld("val_unseen", int(cfg.eval_episodes), stage.style)
-            rounds = [evaluate(model, env, held_out)]
-            print(
-                f"{stage.style}: behaviour cloning on {len(data)} episodes, SR {rounds[-1]['success']:.1f}", flush=True
-            )
+            rounds = [evaluate(model, env, held_out)]  # round 0: behaviour cloning
+            checkpoint(index, stage.style, rounds, data)
             for steps in rounds_steps:
                 if time.time() > deadline:
                     break
@@ -244,18 +256,10 @@ def train(cfg: DictConfig, out: Path) -> dict:
                 data += [rollout(env, episodes[i], model, cfg.beta, rng, cfg, search) for i in picks]
                 fit(model, data, steps, cfg, rng, log, deadline, optim)
                 rounds.append(evaluate(model, env, held_out))
-                print(f"{stage.style}: DAgger round {len(rounds) - 1}, SR {rounds[-1]['success']:.1f}", flush=True)
-            report["stages"].append({"style": stage.style, "samples": sum(len(r.calls) for r in data), "eval": rounds})
-            log({f"{stage.style}/sr": rounds[-1]["success"], f"{stage.style}/spl": rounds[-1]["spl"]})
-            history.append(rounds[-1])
+                checkpoint(index, stage.style, rounds, data)
     finally:
         if logger is not None:
             logger.finish()
-    from tools.make_tiny_checkpoint import save_streamvln
-
-    save_streamvln(model, out, tower=f"stprune/siglip-{cfg.preset}")
-    report.update(minutes=(time.time() - start) / 60, config=OmegaConf.to_container(cfg))
-    (out / "train.json").write_text(json.dumps(report, indent=2))
     return report
 
 

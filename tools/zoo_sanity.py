@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -151,10 +152,17 @@ def main() -> None:
     if args.episodes < 1:
         raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
     res = sanity(args.checkpoint, args.style, args.episodes, args.ratio, args.success_distance, args.max_steps)
-    print("| mode | SR | SPL | OS | NE |\n|---|---|---|---|---|")
+    print(
+        f"{args.episodes} val_unseen {args.style} episodes, greedy decoding, success within {args.success_distance:g} m"
+    )
+    print("| mode | SR (± s.e.) | SPL | OS | NE (m) | nDTW | steps |\n|---|---|---|---|---|---|---|")
     for mode, m in res.items():
-        sr, spl, os_, ne = m["success"], m["spl"], m["oracle_success"], m["navigation_error"]
-        print(f"| {mode} | {sr:.1f} | {spl:.1f} | {os_:.1f} | {ne:.2f} |")
+        sr, n = m["success"], m["episodes"]
+        se = 100 * math.sqrt(sr / 100 * (1 - sr / 100) / n)
+        print(
+            f"| {mode} | {sr:.1f} ± {se:.1f} | {m['spl']:.1f} | {m['oracle_success']:.1f} | "
+            f"{m['navigation_error']:.2f} | {m['ndtw']:.1f} | {m['steps_taken']:.1f} |"
+        )
     gap = res["oracle"]["success"] - res["random"]["success"]
     print(f"oracle - random: {gap:+.1f} SR points ({'passes' if gap >= 10 else 'fails'} the >= 10 check)")
     if args.out:
