@@ -11,15 +11,20 @@ Each frame goes directly and over HTTP back to back, so both see the same machin
 actions must agree. req/s: one sequential client, 1000 / mean ms. HTTP overhead: round trip minus
 the agent time the server reports (transport, routing, image decode, JSON); "in handler": the part
 inside the server's handler (body read, decode, thread hand-off); "/step - direct": each request
-minus the same request made directly.
+minus the same request made directly. The server runs in its own process, as deployed
+(`--in-process`: on a thread of this one), seeded like the direct backend, so both hold the same weights.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
+import socket
+import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -33,6 +38,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 from robot_client import encode  # noqa: E402
 from serve import ServerThread, build_app, rgb_image  # noqa: E402
 
+from eval.run import build_agent  # noqa: E402
 from eval.streaming import StreamingAgent  # noqa: E402
 
 INSTRUCTION = "Walk out of the bedroom into the hallway and stop next to the red box."
@@ -66,6 +72,7 @@ def lockstep_pass(backend, client: httpx.Client, frames: list[np.ndarray], bodie
     """Each frame once through `StreamingAgent.step` and once through `/step`, back to back (which
     goes first alternates), both sessions in lockstep and renewed after each STOP. Rows: direct ms,
     round-trip ms, server-handler ms, server-agent ms."""
+    kind = "image/jpeg" if bodies[0][:2] == b"\xff\xd8" else "image/png"
     agent, sid, rows = None, None, []
     for i, (rgb, body) in enumerate(zip(frames, bodies)):
         if agent is None or agent.done:
@@ -80,7 +87,7 @@ def lockstep_pass(backend, client: httpx.Client, frames: list[np.ndarray], bodie
                 direct_ms = (time.perf_counter() - start) * 1e3
             else:
                 start = time.perf_counter()
-                res = client.post(f"/sessions/{sid}/step", content=body, headers={"content-type": "image/png"}).json()
+                res = client.post(f"/sessions/{sid}/step", content=body, headers={"content-type": kind}).json()
                 rtt = (time.perf_counter() - start) * 1e3
         if res["actions"] != direct.actions:
             raise RuntimeError(f"request {i}: /step gave {res['actions']}, StreamingAgent.step {direct.actions}")
@@ -89,10 +96,49 @@ def lockstep_pass(backend, client: httpx.Client, frames: list[np.ndarray], bodie
     return np.array(rows)
 
 
+@contextmanager
+def server_process(pruner: str, args):
+    """`python tools/serve.py` for `pruner` in its own process (as deployed) on a free loopback
+    port, `OMP_NUM_THREADS=args.threads`; yields its URL once /health answers."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    cmd = [sys.executable, str(ROOT / "tools" / "serve.py"), f"pruner={pruner}", f"ratio={args.ratio}"]
+    cmd += [
+        f"seed={args.seed}",
+        f"serve.port={port}",
+        "serve.log_level=warning",
+        f"serve.model_thread={not args.inline}",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL)
+    url, deadline = f"http://127.0.0.1:{port}", time.monotonic() + 120
+    try:
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"{' '.join(cmd)} exited with {proc.returncode}")
+            try:
+                httpx.get(f"{url}/health", timeout=1).raise_for_status()
+                break
+            except httpx.HTTPError:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the server did not answer on {url} within 120 s") from None
+                time.sleep(0.2)
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
 def bench(pruner: str, args, frames: list[np.ndarray], bodies: list[bytes]) -> dict:
-    app, _ = build_app(config(pruner, args.ratio, args.seed, not args.inline))
-    backend = app.state.sessions.backend
-    with ServerThread(app) as url, httpx.Client(base_url=url, timeout=120) as client:
+    cfg = config(pruner, args.ratio, args.seed, not args.inline)
+    if args.in_process:
+        app, _ = build_app(cfg)
+        backend, server = app.state.sessions.backend, ServerThread(app)
+    else:
+        torch.manual_seed(cfg.seed)  # the same weights as the server's (serve.build_app)
+        backend, server = build_agent(cfg), server_process(pruner, args)
+    with server as url, httpx.Client(base_url=url, timeout=120) as client:
         lockstep_pass(backend, client, frames[: args.warmup], bodies[: args.warmup], 0)
         rows = np.concatenate([lockstep_pass(backend, client, frames, bodies, r) for r in range(args.repeats)])
     direct, rtt, server_ms, agent_ms = rows.T
@@ -141,6 +187,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--format", choices=["png", "jpeg"], default="png", help="frame encoding on the wire")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     p.add_argument("--inline", action="store_true", help="serve.model_thread=false: steps run on the event loop")
+    p.add_argument(
+        "--in-process", action="store_true", help="server on a thread of this process (default: its own process)"
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     frames = record_frames(args.requests, args.frames, args.image_size)
@@ -151,6 +200,7 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"tiny StreamVLN, chunk mode, {args.requests} requests x {args.repeats} passes, {args.frames} frames "
         f"{args.image_size}x{args.image_size} {args.format.upper()} ({kib:.0f} KiB), "
+        f"server {'thread in the client process' if args.in_process else 'in its own process'}, "
         f"steps {'inline on the event loop' if args.inline else 'on a worker thread'}, "
         f"torch {torch.__version__} with {args.threads} thread(s), {platform.processor() or platform.machine()}\n"
     )
