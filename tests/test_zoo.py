@@ -1,0 +1,25 @@
+"""The shipped model-zoo agent loads through `from_pretrained` and navigates as recorded."""
+
+from pathlib import Path
+
+import pytest
+
+from models.streamvln import StreamVLN
+
+ZOO = Path(__file__).resolve().parents[1] / "zoo" / "streamvln_zoo_miniworld"
+
+
+def test_the_zoo_agent_loads_with_its_preset_shapes_and_reaches_recorded_goals():
+    from eval.envs.miniworld import MiniWorldVLN, load_miniworld
+    from eval.run import run_episode
+
+    model = StreamVLN.from_pretrained(str(ZOO), dtype="float32")
+    assert (model.grid, model.window_size, model.num_history, model.spatial_pool) == (8, 4, 4, "none")
+    try:
+        env = MiniWorldVLN(image_size=112, success_distance=1.0, max_steps=120)
+        episodes = load_miniworld("val_unseen", 4, "goal")
+        env.reset(episodes[0])
+    except Exception as err:  # no EGL / miniworld on this machine
+        pytest.skip(f"MiniWorld cannot render here: {err}")
+    records = [run_episode(model, env, e) for e in episodes]
+    assert sum(r["success"] for r in records) >= 2  # 3 of 4 here; random weights reach none
