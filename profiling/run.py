@@ -120,6 +120,7 @@ def efficiency(cfg: DictConfig) -> list[dict]:
     device, dtype = torch.device(spec.pop("device", "cpu")), dtype_of(spec.pop("dtype", "float32"))
     for key in ("checkpoint", "max_new_tokens"):
         spec.pop(key, None)
+    spec = {k: v for k, v in spec.items() if v is not None}  # null: the preset's own
     with device:  # random init directly on the device (the full preset has billions of weights)
         model = BACKENDS[name].from_preset(preset, seed=cfg.seed, max_new_tokens=cfg.decode_tokens, **spec)
     model = model.to(dtype=dtype)

@@ -258,10 +258,14 @@ def test_bad_requests_get_a_one_line_4xx_and_the_server_keeps_answering(server, 
         pass
     r = strict.post(f"/sessions/{sid}/step", content=png(rgb), headers=raw)
     assert r.status_code == 409 and f"session {sid} is over after 2 steps" in r.json()["detail"]
-    new_session(strict)
-    r = strict.post("/sessions", json={"instruction": "go"})
-    assert r.status_code == 429 and "max_sessions=2" in r.json()["detail"]
-    assert strict.get("/health").json()["sessions"] == 2
+    _, _, sessions = server
+    full = serve.create_app(sessions.backend, serve.ServeOptions(max_sessions=2), {"model": "streamvln"})
+    with serve.ServerThread(full) as url, httpx.Client(base_url=url, timeout=30) as limited:
+        for _ in range(2):  # no idle expiry here (the strict server frees sessions after 0.3 s)
+            new_session(limited)
+        r = limited.post("/sessions", json={"instruction": "go"})
+        assert r.status_code == 429 and "max_sessions=2" in r.json()["detail"]
+        assert limited.get("/health").json()["sessions"] == 2
 
 
 def test_a_failing_step_is_a_500_that_closes_only_its_session(server):
