@@ -56,13 +56,18 @@ def load_dataset(cfg: DictConfig) -> list[Episode]:
     raise KeyError(f"dataset config {name!r} needs 'path' (and 'gt_path') or be one of r2r, rxr")
 
 
+def model_settings(model_cfg: DictConfig) -> dict:
+    """The `model` config group as a dict, null entries dropped: null means the checkpoint's or
+    preset's own value (e.g. `spatial_pool`)."""
+    return {k: v for k, v in OmegaConf.to_container(model_cfg, resolve=True).items() if v is not None}
+
+
 def build_agent(cfg: DictConfig, device: str | None = None):
     """The backend with its pruner: from a checkpoint folder if given, else the seeded preset."""
     params = OmegaConf.to_container(cfg.pruner, resolve=True)
     pruner = build_pruner(params.pop("name"), ratio=cfg.ratio, keep=cfg.keep, seed=cfg.seed, **params)
-    model = dict(OmegaConf.to_container(cfg.model, resolve=True))
-    name, preset, checkpoint = model.pop("name"), model.pop("preset"), model.pop("checkpoint")
-    model = {k: v for k, v in model.items() if v is not None}  # null: the checkpoint's or preset's own
+    model = model_settings(cfg.model)
+    name, preset, checkpoint = model.pop("name"), model.pop("preset", None), model.pop("checkpoint", None)
     dtype, device = model.pop("dtype"), device or model.pop("device")
     model.pop("device", None)
     if name not in BACKENDS:

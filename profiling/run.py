@@ -31,6 +31,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
+from eval.run import model_settings  # noqa: E402
 from models import BACKENDS  # noqa: E402
 from models.checkpoints import dtype_of  # noqa: E402
 from models.streamvln import history_indices  # noqa: E402
@@ -115,12 +116,11 @@ class PhaseClock:
 
 
 def efficiency(cfg: DictConfig) -> list[dict]:
-    spec = OmegaConf.to_container(cfg.model, resolve=True)
+    spec = model_settings(cfg.model)
     name, preset = spec.pop("name"), spec.pop("preset")
     device, dtype = torch.device(spec.pop("device", "cpu")), dtype_of(spec.pop("dtype", "float32"))
     for key in ("checkpoint", "max_new_tokens"):
         spec.pop(key, None)
-    spec = {k: v for k, v in spec.items() if v is not None}  # null: the preset's own
     with device:  # random init directly on the device (the full preset has billions of weights)
         model = BACKENDS[name].from_preset(preset, seed=cfg.seed, max_new_tokens=cfg.decode_tokens, **spec)
     model = model.to(dtype=dtype)

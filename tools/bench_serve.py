@@ -36,9 +36,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 from robot_client import encode  # noqa: E402
-from serve import ServerThread, build_app, rgb_image  # noqa: E402
+from serve import ServerThread, build_app, build_backend, rgb_image  # noqa: E402
 
-from eval.run import build_agent  # noqa: E402
 from eval.streaming import StreamingAgent  # noqa: E402
 
 INSTRUCTION = "Walk out of the bedroom into the hallway and stop next to the red box."
@@ -60,10 +59,14 @@ def record_frames(n: int, source: str, size: int) -> list[np.ndarray]:
     return out
 
 
-def config(pruner: str, ratio: float, seed: int, model_thread: bool = True):
+def overrides(pruner: str, args) -> list[str]:
+    """The `conf/serve.yaml` overrides of one benchmarked server (and of its direct twin)."""
+    return [f"pruner={pruner}", f"ratio={args.ratio}", f"seed={args.seed}", f"serve.model_thread={not args.inline}"]
+
+
+def config(overrides: list[str]):
     from hydra import compose, initialize_config_dir
 
-    overrides = [f"pruner={pruner}", f"ratio={ratio}", f"seed={seed}", f"serve.model_thread={model_thread}"]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         return compose(config_name="serve", overrides=overrides)
 
@@ -97,20 +100,20 @@ def lockstep_pass(backend, client: httpx.Client, frames: list[np.ndarray], bodie
 
 
 @contextmanager
-def server_process(pruner: str, args):
-    """`python tools/serve.py` for `pruner` in its own process (as deployed) on a free loopback
-    port, `OMP_NUM_THREADS=args.threads`; yields its URL once /health answers."""
+def server_process(overrides: list[str], threads: int):
+    """`python tools/serve.py <overrides>` in its own process (as deployed) on a free loopback port,
+    `OMP_NUM_THREADS=threads`; yields its URL once /health answers."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    cmd = [sys.executable, str(ROOT / "tools" / "serve.py"), f"pruner={pruner}", f"ratio={args.ratio}"]
-    cmd += [
-        f"seed={args.seed}",
+    cmd = [
+        sys.executable,
+        str(ROOT / "tools" / "serve.py"),
+        *overrides,
         f"serve.port={port}",
         "serve.log_level=warning",
-        f"serve.model_thread={not args.inline}",
     ]
-    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL)
     url, deadline = f"http://127.0.0.1:{port}", time.monotonic() + 120
     try:
@@ -131,13 +134,12 @@ def server_process(pruner: str, args):
 
 
 def bench(pruner: str, args, frames: list[np.ndarray], bodies: list[bytes]) -> dict:
-    cfg = config(pruner, args.ratio, args.seed, not args.inline)
+    cfg = config(overrides(pruner, args))
     if args.in_process:
         app, _ = build_app(cfg)
         backend, server = app.state.sessions.backend, ServerThread(app)
     else:
-        torch.manual_seed(cfg.seed)  # the same weights as the server's (serve.build_app)
-        backend, server = build_agent(cfg), server_process(pruner, args)
+        backend, server = build_backend(cfg), server_process(overrides(pruner, args), args.threads)
     with server as url, httpx.Client(base_url=url, timeout=120) as client:
         lockstep_pass(backend, client, frames[: args.warmup], bodies[: args.warmup], 0)
         rows = np.concatenate([lockstep_pass(backend, client, frames, bodies, r) for r in range(args.repeats)])

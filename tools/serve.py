@@ -339,15 +339,20 @@ def describe(cfg: DictConfig) -> dict:
     }
 
 
-def build_app(cfg: DictConfig):
-    """Model and app from a composed `conf/serve.yaml` config; returns (app, options)."""
+def build_backend(cfg: DictConfig):
+    """The model of a composed config, seeded as `eval/run.py` seeds it (same seed, same weights)."""
     import torch
 
     from eval.run import build_agent
 
-    options = ServeOptions(**OmegaConf.to_container(cfg.serve, resolve=True))
     torch.manual_seed(cfg.seed)
-    return create_app(build_agent(cfg), options, describe(cfg)), options
+    return build_agent(cfg)
+
+
+def build_app(cfg: DictConfig):
+    """Model and app from a composed `conf/serve.yaml` config; returns (app, options)."""
+    options = ServeOptions(**OmegaConf.to_container(cfg.serve, resolve=True))
+    return create_app(build_backend(cfg), options, describe(cfg)), options
 
 
 class ServerThread:

@@ -35,7 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from eval.envs.miniworld import Landmark, MiniWorldVLN, _goal_point, load_miniworld  # noqa: E402
+from eval.envs.miniworld import Landmark, MiniWorldVLN, _goal_point, _heading, load_miniworld  # noqa: E402
 from eval.metrics import aggregate  # noqa: E402
 from eval.run import run_episode  # noqa: E402
 from models.streamvln import ACTIONS, StreamVLN, history_indices  # noqa: E402
@@ -54,9 +54,6 @@ class Rollout:
     calls: list[tuple[int, list[int]]] = field(default_factory=list)  # (step, expert chunk)
 
 
-FOV = math.radians(60.0)  # MiniWorld's camera (cam_fov_y; the frames are square)
-
-
 def goal_landmark(env: MiniWorldVLN) -> Landmark:
     """The landmark whose goal point (`_goal_point`, as the episode generator placed it) is the goal."""
     points = [_goal_point(env.expert_grid, env.house, lm) for lm in env.house.landmarks]
@@ -66,9 +63,9 @@ def goal_landmark(env: MiniWorldVLN) -> Landmark:
 class Teacher:
     """The expert the agent imitates: the shortest-path follower with STOP within `stop` m (inside
     the success radius, so a learner that stops a step early still succeeds) and, with `search`,
-    a visual search first: turn left until the goal landmark has been in view (its centre within
-    the middle 50 degrees of the 60-degree field), since the shortest way round is invisible to a
-    learner that has not seen the object yet."""
+    a visual search first: turn left until the goal landmark has been in view (its centre at least
+    5 degrees inside the camera's field; the frames are square, so it spans `cam_fov_y`), since the
+    shortest way round is invisible to a learner that has not seen the object yet."""
 
     def __init__(self, env: MiniWorldVLN, search: bool, stop: float):
         self.env, self.stop = env, stop
@@ -77,8 +74,9 @@ class Teacher:
 
     def visible(self) -> bool:
         agent = self.env.world.agent
-        want = math.atan2(-(self.landmark.z - agent.pos[2]), self.landmark.x - agent.pos[0])
-        return abs((want - agent.dir + math.pi) % (2 * math.pi) - math.pi) < FOV / 2 - math.radians(5.0)
+        want = _heading(agent.pos, np.array([self.landmark.x, 0.0, self.landmark.z]))
+        off = abs((want - agent.dir + math.pi) % (2 * math.pi) - math.pi)
+        return off < math.radians(agent.cam_fov_y / 2 - 5.0)
 
     def observe(self) -> None:
         """Update what has been seen from the agent's current pose (after every executed step)."""
