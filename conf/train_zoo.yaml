@@ -13,6 +13,8 @@ dagger_rounds: 4
 dagger_episodes: 300
 dagger_steps: 1000         # updates per DAgger round, on the union of all rollouts so far
 beta: 0.3                  # expert's share of executed actions in DAgger rollouts
+prune_fraction: 0.5        # share of training calls that see only some patches per frame (at their unpruned
+prune_ratios: [0.7, 0.8, 0.9]  # positions): the goal object's patches, then random ones, at one of these ratios
 batch_size: 32
 lr: 2.0e-3
 weight_decay: 0.01

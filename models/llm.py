@@ -78,14 +78,18 @@ class LayerwiseLM:
         pruner: LLMPruner | None = None,
         visual_index: Tensor | None = None,
         num_frames: int = 1,
+        positions: Tensor | None = None,
     ) -> Tensor:
         """Prefill (or decode, for one token) `embeds` `(1, L, H)`, appending to `cache`; with an
         in-LLM pruner and `visual_index` `(V,)` the visual tokens are pruned after its layers.
+        `positions` `(L,)`: increasing offsets of the tokens from the window's next position (default
+        `0..L-1`; gaps where pruned tokens would have been); the next call starts after the last.
         Returns the next-token logits `(1, vocab)` of the last position."""
         h = embeds
         n = h.shape[1]
-        pos = torch.arange(self.next_position, self.next_position + n, device=h.device)[None]
-        self.next_position += n
+        offsets = torch.arange(n, device=h.device) if positions is None else positions.to(h.device)
+        pos = (self.next_position + offsets)[None]
+        self.next_position += int(offsets[-1]) + 1
         active = pruner is not None and visual_index is not None and n > 1
         if active:
             pruner.prepare_llm(embeds, visual_index, num_frames)

@@ -12,7 +12,9 @@ Faithful to InternRobotics/StreamVLN (`streamvln_eval.py`, `stream_video_vln.py`
 - greedy decoding until `<|im_end|>`, actions parsed with `STOP|↑|←|→` (none -> STOP).
 When a pruner keeps fewer than all tokens, the kept tokens (original order) replace the pooled grid;
 it selects on the tower features (`prune_at: pre_projector`) or on the projected tokens
-(`post_projector`, where DivPrune's upstream code prunes).
+(`post_projector`, where DivPrune's upstream code prunes). The kept tokens are renumbered contiguously
+(as upstream) or, with `keep_positions`, keep the RoPE positions they have in the unpruned prompt
+(counted on the tower's unpooled grid), so the text after them does not move.
 Upstream crashes when a window's first call does not fall on a multiple of 32 (its `<memory>` then
 has no frames, InternRobotics/StreamVLN#80); here history is sampled from that call's step instead.
 """
@@ -73,14 +75,15 @@ PRESETS = {
         ),
     ),
     # the model-zoo agent trained on the embedded benchmark (tools/train_zoo.py): 112 px frames, an 8 x 8
-    # patch grid, every 4-step call a window start with 4 memory frames, no pooling
+    # patch grid, every 4-step call a window start with 4 memory frames, no pooling, pruned tokens keep
+    # their positions (a 3-layer LM trained on whole frames loses its way when later tokens move up)
     "zoo_miniworld": dict(
         image_size=112,
         vision=dict(hidden_size=96, intermediate_size=192, num_hidden_layers=2, num_attention_heads=4),
         llm=dict(
             hidden_size=128, intermediate_size=256, num_hidden_layers=3, num_attention_heads=4, num_key_value_heads=2
         ),
-        model=dict(num_history=4, window=4, spatial_pool="none", max_new_tokens=8),
+        model=dict(num_history=4, window=4, spatial_pool="none", max_new_tokens=8, keep_positions=True),
     ),
     # the released shapes: SigLIP-so400m (26 of 27 layers), Qwen2-7B
     "full": dict(
@@ -153,6 +156,7 @@ class Window:
 
     cache: DynamicCache | None = None
     embeds: list[Tensor] = field(default_factory=list)
+    offsets: list[Tensor] = field(default_factory=list)  # each part's position offsets (see `embed_prompt`)
     pending: Tensor | None = None  # the last generated token, not yet in the cache
 
 
@@ -174,6 +178,7 @@ class StreamVLN(nn.Module):
         max_new_tokens: int = 16,
         kv_cache: bool = True,
         prune_at: str = "pre_projector",
+        keep_positions: bool = False,
     ):
         super().__init__()
         if spatial_pool not in ("bilinear", "none"):
@@ -194,7 +199,7 @@ class StreamVLN(nn.Module):
         self.image_id, self.memory_id = tokenizer.convert_tokens_to_ids([IMAGE_TOKEN, MEMORY_TOKEN])
         self.end_id = tokenizer.convert_tokens_to_ids("<|im_end|>")
         self.spatial_pool, self.num_history, self.window_size = spatial_pool, num_history, window
-        self.max_new_tokens, self.kv_cache = max_new_tokens, kv_cache
+        self.max_new_tokens, self.kv_cache, self.keep_positions = max_new_tokens, kv_cache, bool(keep_positions)
         self.set_pruner(pruner or build_pruner("none"))
         self.grid = vision_config.image_size // vision_config.patch_size
         self.frames = FrameCache(self._encode, vision_config.image_size)
@@ -250,6 +255,7 @@ class StreamVLN(nn.Module):
         kwargs.setdefault("spatial_pool", "none" if pool is None else pool)
         kwargs.setdefault("num_history", cfg.get("num_history", 8))
         kwargs.setdefault("window", cfg.get("window", 32))
+        kwargs.setdefault("keep_positions", cfg.get("keep_positions", False))
         with torch.device("meta"):
             model = cls(vision, llm, tokenizer, pruner=pruner, **kwargs)
         dt = dtype_of(dtype)
@@ -355,21 +361,43 @@ class StreamVLN(nn.Module):
         text += chat("user", user_turn(self.instruction if first else None, memory))
         return text + chat("assistant", "")
 
-    def embed_prompt(self, text: str, image: Tensor, memory: Tensor | None) -> tuple[Tensor, Tensor]:
+    def embed_prompt(
+        self, text: str, image: Tensor, memory: Tensor | None, kept: dict | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """Tokenize `text` and splice the visual tokens at `<image>` / `<memory>`: embeddings
-        `(1, L, H)` and the positions of the visual tokens `(V,)`."""
+        `(1, L, H)`, the indices of the visual tokens `(V,)` and the position offsets `(L,)`.
+        Offsets count `0..L-1`, unless `kept` gives, for `"image"` / `"memory"`, the unpruned indices
+        `(k,)` of the given tokens and the unpruned count: then every token gets the offset it has
+        in the unpruned prompt (the pruned tokens leave gaps)."""
         ids = torch.tensor(self.tokenizer(text, add_special_tokens=False).input_ids, device=self.device)
         emb = self.llm.get_input_embeddings()
-        parts, visual, start, length = [], [], 0, 0
+        parts, visual, offsets, start, length, origin = [], [], [], 0, 0, 0
         for pos in ((ids == self.image_id) | (ids == self.memory_id)).nonzero().flatten().tolist():
-            tokens = image if ids[pos] == self.image_id else memory
+            name = "image" if ids[pos] == self.image_id else "memory"
+            tokens = image if name == "image" else memory
             parts += [emb(ids[start:pos]), tokens]
-            length += pos - start
+            offsets.append(torch.arange(origin, origin + pos - start, device=self.device))
+            length, origin = length + pos - start, origin + pos - start
             visual.append(torch.arange(length, length + tokens.shape[0], device=self.device))
-            length += tokens.shape[0]
+            index, count = (kept or {}).get(name, (None, tokens.shape[0]))
+            offsets.append(origin + (visual[-1] - length if index is None else torch.as_tensor(index).to(self.device)))
+            length, origin = length + tokens.shape[0], origin + count
             start = pos + 1
         parts.append(emb(ids[start:]))
-        return torch.cat([p.to(emb.weight.dtype) for p in parts]).unsqueeze(0), torch.cat(visual)
+        offsets.append(torch.arange(origin, origin + ids.numel() - start, device=self.device))
+        embeds = torch.cat([p.to(emb.weight.dtype) for p in parts]).unsqueeze(0)
+        return embeds, torch.cat(visual), torch.cat(offsets)
+
+    def kept_layout(self, info: dict, history: list[int]) -> dict | None:
+        """`embed_prompt`'s `kept` for a pruned call (`visual_tokens`' info) when the model keeps the
+        pruned tokens' positions (`keep_positions`), else None."""
+        if not self.keep_positions or "kept_current" not in info:
+            return None
+        n = self.grid**2
+        kept = {"image": (info["kept_current"], n)}
+        if info.get("kept_history") is not None:
+            kept["memory"] = (info["kept_history"], n * len(history))
+        return kept
 
     @torch.no_grad()
     def call(self) -> list[int]:
@@ -378,11 +406,12 @@ class StreamVLN(nn.Module):
         first = self.win.cache is None and not self.win.embeds
         history = history_indices(current, self.num_history) if first else []
         image, memory, info = self.visual_tokens(current, history)
-        new, visual = self.embed_prompt(self.prompt_text(first, bool(history)), image, memory)
+        kept = self.kept_layout(info, history)
+        new, visual, offsets = self.embed_prompt(self.prompt_text(first, bool(history)), image, memory, kept)
         if self.win.pending is not None:
             new = torch.cat([self.llm.get_input_embeddings()(self.win.pending).unsqueeze(0), new], dim=1)
-            visual = visual + 1
-        generated = self.generate(new, visual, 1 + len(history))
+            visual, offsets = visual + 1, torch.cat([offsets.new_zeros(1), offsets + 1])
+        generated = self.generate(new, visual, 1 + len(history), offsets)
         text = self.tokenizer.decode(generated)
         self.last_call = {
             "step": self.step_id,
@@ -393,20 +422,22 @@ class StreamVLN(nn.Module):
         }
         return parse_actions(text)
 
-    def generate(self, new: Tensor, visual: Tensor, num_frames: int) -> list[int]:
-        """Greedy decoding after prefilling `new` `(1, L, H)` (visual tokens at `visual`); keeps
-        the window state. An in-LLM pruner prunes the prefill's visual tokens."""
+    def generate(self, new: Tensor, visual: Tensor, num_frames: int, offsets: Tensor | None = None) -> list[int]:
+        """Greedy decoding after prefilling `new` `(1, L, H)` (visual tokens at `visual`, position
+        offsets `offsets`, see `embed_prompt`); keeps the window state. An in-LLM pruner prunes the
+        prefill's visual tokens."""
+        offsets = torch.arange(new.shape[1], device=new.device) if offsets is None else offsets
         win = self.win
         pruner = self.pruner if isinstance(self.pruner, LLMPruner) and self.pruning(self.grid**2) else None
         if self.kv_cache:
             if win.cache is None:
                 win.cache = DynamicCache()
                 self.runner.reset()
-            logits = self.runner.forward(new, win.cache, pruner, visual, num_frames)
+            logits = self.runner.forward(new, win.cache, pruner, visual, num_frames, offsets)
         else:
             win.embeds.append(new)
-            self.runner.reset()
-            logits = self.runner.forward(torch.cat(win.embeds, dim=1), DynamicCache())
+            win.offsets.append(offsets)
+            logits = self._reprefill()
         self.last_logits = logits.float()  # next-token logits after this call's prefill
         out = []
         for _ in range(self.max_new_tokens):
@@ -419,7 +450,16 @@ class StreamVLN(nn.Module):
                 logits = self.runner.forward(step, win.cache, pruner)
             else:
                 win.embeds.append(step)
-                self.runner.reset()
-                logits = self.runner.forward(torch.cat(win.embeds, dim=1), DynamicCache())
+                win.offsets.append(offsets.new_zeros(1))
+                logits = self._reprefill()
         win.pending = torch.tensor(out[-1:], device=self.device)
         return out
+
+    def _reprefill(self) -> Tensor:
+        """Without a KV cache: prefill the whole window again (each part's offsets after the last)."""
+        win, parts, base = self.win, [], 0
+        for offsets in win.offsets:
+            parts.append(base + offsets)
+            base += int(offsets[-1]) + 1
+        self.runner.reset()
+        return self.runner.forward(torch.cat(win.embeds, dim=1), DynamicCache(), positions=torch.cat(parts))

@@ -10,7 +10,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-from make_tiny_checkpoint import write_streamvln  # noqa: E402
+from make_tiny_checkpoint import save_streamvln, write_streamvln  # noqa: E402
 
 from models.streamvln import StreamVLN  # noqa: E402
 
@@ -54,6 +54,20 @@ def test_round_trip_same_weights_and_actions(ckpt):
         m.reset("go to the door.")
     assert [model.act(f) for f in frames] == [loaded.act(f) for f in frames]
     assert torch.equal(model.last_logits, loaded.last_logits)
+
+
+def test_keep_positions_is_saved_and_absent_means_false(ckpt, tmp_path):
+    assert StreamVLN.from_pretrained(str(ckpt[0]), dtype="float32").keep_positions is False
+    cfg = json.loads((ckpt[0] / "config.json").read_text())
+    assert cfg["keep_positions"] is False
+    model = StreamVLN.from_preset("zoo_miniworld", seed=0)
+    assert model.keep_positions is True
+    save_streamvln(model, tmp_path, tower="stprune/siglip-zoo_miniworld")
+    assert StreamVLN.from_pretrained(str(tmp_path), dtype="float32").keep_positions is True
+    zoo = json.loads((tmp_path / "config.json").read_text())
+    del zoo["keep_positions"]  # a checkpoint written before the field
+    (tmp_path / "config.json").write_text(json.dumps(zoo))
+    assert StreamVLN.from_pretrained(str(tmp_path), dtype="float32").keep_positions is False
 
 
 def test_bf16_load(ckpt):

@@ -131,11 +131,48 @@ def test_pruned_call_equals_model_on_gathered_tokens():
     assert call["kept_history"] == sel.history[0].tolist() and len(sel.history[0]) == 8 * 72
     img = m.mm_projector(cur.features[0, sel.current[0]])
     mem = m.mm_projector(hist.features.flatten(0, 1)[sel.history[0]])
-    emb, visual = m.embed_prompt(m.prompt_text(True, True), img, mem)
-    assert visual.numel() == 9 * 72
+    emb, visual, offsets = m.embed_prompt(m.prompt_text(True, True), img, mem)
+    assert visual.numel() == 9 * 72 and torch.equal(offsets, torch.arange(emb.shape[1]))
     with torch.no_grad():
         want = m.llm(inputs_embeds=emb).logits[:, -1]
     torch.testing.assert_close(m.last_logits, want.float())  # the step-8 call opened its window
+
+
+def test_keep_positions_call_equals_unpruned_prompt_with_rows_removed():
+    """With `keep_positions` the pruned call's logits are the LLM's on the unpruned prompt's rows that
+    survive (text + kept tokens) at their unpruned positions."""
+    m = tiny(seed=2, pruner=build_pruner("ours", ratio=0.9), keep_positions=True)
+    run(m, 9)
+    call = m.last_call
+    cur, hist = m.frames.tokens([8]), m.frames.tokens(list(range(8)))
+    img, mem = m.mm_projector(cur.features[0]), m.mm_projector(hist.features.flatten(0, 1))
+    full, visual, offsets = m.embed_prompt(m.prompt_text(True, True), img, mem)  # every token, unpruned
+    assert torch.equal(offsets, torch.arange(full.shape[1]))
+    drop = torch.ones(full.shape[1], dtype=torch.bool)
+    drop[visual] = False
+    mem_start, img_start = int(visual[0]), int(visual[8 * 729])
+    drop[mem_start + torch.tensor(call["kept_history"])] = True
+    drop[img_start + torch.tensor(call["kept_current"])] = True
+    rows = drop.nonzero().flatten()
+    with torch.no_grad():
+        want = m.llm(inputs_embeds=full[:, rows], position_ids=rows[None]).logits[:, -1]
+    torch.testing.assert_close(m.last_logits, want.float(), rtol=1e-4, atol=1e-5)
+    plain = tiny(seed=2, pruner=build_pruner("ours", ratio=0.9))
+    run(plain, 9)
+    assert not torch.allclose(plain.last_logits, m.last_logits)  # renumbered positions give other logits
+
+
+def test_keep_positions_without_pruning_changes_nothing():
+    a, b = tiny(seed=4), tiny(seed=4, keep_positions=True, pruner=build_pruner("ours", ratio=0.0))
+    assert run(a, 12) == run(b, 12)
+    assert torch.equal(a.last_logits, b.last_logits)
+
+
+def test_keep_positions_kv_cache_equals_recompute():
+    make = dict(seed=3, keep_positions=True, pruner=build_pruner("divprune", ratio=0.8))
+    a, b = tiny(**make), tiny(**make, kv_cache=False)
+    assert run(a, 12) == run(b, 12)
+    torch.testing.assert_close(a.last_logits, b.last_logits, rtol=1e-4, atol=1e-5)
 
 
 def test_kv_cache_equals_recompute():

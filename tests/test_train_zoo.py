@@ -8,7 +8,9 @@ import torch
 from omegaconf import OmegaConf
 
 from models.streamvln import StreamVLN, parse_actions
-from tools.train_zoo import Rollout, Teacher, batch_loss, fit, target_ids
+from pruners import build_pruner
+from tools.train_zoo import Rollout, Teacher, batch_loss, fit, pruned_view, target_ids, target_logits
+from tools.zoo_sanity import goal_first
 
 
 def test_target_tokens_parse_back_to_the_chunk():
@@ -102,11 +104,75 @@ def test_patch_change_and_the_oracle_keep_the_goal_patches():
     with pytest.raises(ValueError, match="patch grid"):
         patch_change(a, b, 5)
     flat = np.zeros(16)
-    oracle = OraclePruner([change, flat, change], keep=2)
+    oracle = OraclePruner([change, flat, change], keep=3, seed=7)
     oracle.frames = (2, [0, 1])
-    sel = oracle.select(TokenBatch(torch.zeros(1, 16, 4), history=torch.zeros(1, 2, 16, 4)))
-    assert sel.current.tolist() == [[1, 15]]
-    assert sel.history.tolist() == [[1, 15, 16 + 0, 16 + 1]]  # frame 1 changes nowhere: lowest indices
+    feats = torch.randn(1, 3, 16, 4)
+    sel = oracle.select(TokenBatch(feats[:, 2], history=feats[:, :2]))
+    rand = build_pruner("random", keep=3, seed=7)
+    fill = lambda f: rand.select(TokenBatch(feats[:, f])).current[0].tolist()  # noqa: E731
+    # the goal's two patches, then the random pruner's first choice among the rest
+    first = [i for i in rand.choose(feats[:, 2], None, 16)[0].tolist() if i not in (1, 15)][0]
+    assert sel.current.tolist() == [sorted([1, 15, first])]
+    assert sel.history[0, 3:].tolist() == [16 + i for i in fill(1)]  # frame 1 changes nowhere: random's own
+
+
+def test_goal_first_ranks_goal_patches_then_fill_scores():
+    change = np.array([0.0, 5.0, 0.0, 9.0, 5.0, 0.0])
+    fill = np.array([0.1, 0.0, 0.9, 0.0, 0.0, 0.5])
+    assert goal_first(change, 1, fill).tolist() == [3]
+    assert goal_first(change, 2, fill).tolist() == [1, 3]  # tie 5 / 5: the lower index
+    assert goal_first(change, 4, fill).tolist() == [1, 2, 3, 4]
+    assert goal_first(change, 6, fill).tolist() == list(range(6))
+    assert goal_first(np.zeros(6), 2, fill).tolist() == [2, 5]  # no goal in view: the fill order
+    assert goal_first(np.zeros(6), 2, np.zeros(6)).tolist() == [0, 1]  # all tied: lowest indices
+
+
+def test_pruned_views_keep_the_budget_and_the_goal():
+    rng = np.random.default_rng(0)
+    change = np.zeros((10, 64))
+    change[:, [5, 40]] = 3.0
+    ro = Rollout("go to the red box and stop.", np.zeros((10, 8, 8, 3), np.uint8), [], change)
+    never = OmegaConf.create({"prune_fraction": 0.0, "prune_ratios": [0.9]})
+    always = OmegaConf.create({"prune_fraction": 1.0, "prune_ratios": [0.9]})
+    assert pruned_view(ro, 8, 4, 64, 4, never, rng) is None
+    assert pruned_view(Rollout("x", ro.frames, []), 8, 4, 64, 4, always, rng) is None  # no goal record
+    view = pruned_view(ro, 8, 4, 64, 4, always, rng)  # memory frames 0, 2, 4, 6 and the current one
+    assert len(view) == 5 and all(len(v) == 6 and {5, 40} <= set(v.tolist()) for v in view)
+
+
+def test_a_pruned_training_view_scores_what_the_pruned_agent_computes():
+    """The first target position's logits of a pruned view are the agent's own logits on a call that
+    keeps the same patches (at their unpruned positions: `keep_positions`)."""
+    from tools.zoo_sanity import OraclePruner
+
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 256, (5, 112, 112, 3), dtype=np.uint8)
+    change = rng.random((5, 64)) + 0.1  # every patch "changes": the view and the oracle rank alike
+    ro = Rollout("go to the red box and stop.", frames, [], change)
+    cfg = OmegaConf.create({"prune_fraction": 1.0, "prune_ratios": [0.9]})
+    m = StreamVLN.from_preset("zoo_miniworld", seed=4)
+    view = pruned_view(ro, 4, m.window_size, 64, m.num_history, cfg, rng)
+    oracle = OraclePruner(list(change), ratio=0.9)
+    calls = m.visual_tokens
+
+    def visual_tokens(current, history):
+        oracle.frames = (current, history)
+        return calls(current, history)
+
+    m.visual_tokens = visual_tokens
+    m.set_pruner(oracle)
+    m.reset(ro.instruction)
+    for f in frames:
+        m.act(f)
+    assert m.last_call["step"] == 4 and m.last_call["history"] == [0, 1, 2, 3]
+    assert m.last_call["kept_current"] == view[-1].tolist()
+    with torch.no_grad():
+        logits, _ = target_logits(m, [(ro, 4, [1, 0])], [view])
+    torch.testing.assert_close(logits[0], m.last_logits[0], rtol=1e-4, atol=1e-4)
+    m.keep_positions = False
+    with torch.no_grad():
+        renumbered, _ = target_logits(m, [(ro, 4, [1, 0])], [view])
+    assert not torch.allclose(renumbered[0], logits[0], atol=1e-3)
 
 
 def test_a_batch_scores_each_call_as_it_scores_alone():

@@ -40,6 +40,8 @@ from eval.metrics import aggregate  # noqa: E402
 from eval.run import run_episode  # noqa: E402
 from models.streamvln import ACTIONS, StreamVLN, history_indices  # noqa: E402
 from models.vision import to_pixels  # noqa: E402
+from pruners.budget import keep_count  # noqa: E402
+from tools.zoo_sanity import GoalRemoved, goal_first, patch_change  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SYMBOLS = {v: k for k, v in ACTIONS.items()}
@@ -52,6 +54,7 @@ class Rollout:
     instruction: str
     frames: np.ndarray
     calls: list[tuple[int, list[int]]] = field(default_factory=list)  # (step, expert chunk)
+    goal_change: np.ndarray | None = None  # (T + 1, N) per-patch pixel change without the goal object
 
 
 def goal_landmark(env: MiniWorldVLN) -> Landmark:
@@ -103,13 +106,16 @@ class Teacher:
         return out
 
 
-def rollout(env, episode, model: StreamVLN | None, beta: float, rng, cfg, search: bool) -> Rollout:
+def rollout(env, episode, model: StreamVLN | None, beta: float, rng, cfg, search: bool, grid: int = 8) -> Rollout:
     """Run one episode, executing the teacher's action with probability `beta` (always without a
     model) and the model's otherwise; label every visited step with the teacher's next `cfg.chunk`
-    actions (each a possible call state: the agent calls the model every `window` steps)."""
+    actions (each a possible call state: the agent calls the model every `window` steps). With
+    `cfg.prune_fraction` > 0 each frame's goal patches on the `grid x grid` patches are recorded too."""
     obs = env.reset(episode)
     teacher = Teacher(env, search, float(cfg.teacher_stop))
     frames, calls = [obs], []
+    without = GoalRemoved(env) if float(cfg.get("prune_fraction", 0)) > 0 else None
+    changes = [patch_change(obs, without(), grid)] if without else None
     if model is not None:
         model.reset(episode.instruction)
     for t in range(int(cfg.max_steps)):
@@ -122,7 +128,9 @@ def rollout(env, episode, model: StreamVLN | None, beta: float, rng, cfg, search
         action = expert if agent_action is None or rng.random() < beta else agent_action
         obs = env.step(action)
         frames.append(obs)
-    return Rollout(episode.instruction, np.stack(frames), calls)
+        if without:
+            changes.append(patch_change(obs, without(), grid))
+    return Rollout(episode.instruction, np.stack(frames), calls, None if changes is None else np.stack(changes))
 
 
 def memory_frames(t: int, n: int, window: int) -> list[int]:
@@ -139,31 +147,63 @@ def target_ids(model: StreamVLN, chunk: list[int]) -> list[int]:
     return model.tokenizer(text, add_special_tokens=False).input_ids
 
 
-def batch_loss(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]]) -> torch.Tensor:
-    """Mean next-token loss on the target tokens of a batch of calls (memory + current frame)."""
+def pruned_view(ro: Rollout, t: int, window: int, n: int, history: int, cfg, rng) -> list[np.ndarray] | None:
+    """With probability `cfg.prune_fraction` (rollouts with `goal_change` only), the kept patches of
+    each frame of the call at step `t` (memory frames, then the current one) at a ratio drawn from
+    `cfg.prune_ratios`: the goal object's patches, then others at random (`goal_first`); else None."""
+    if ro.goal_change is None or rng.random() >= float(cfg.get("prune_fraction", 0)):
+        return None
+    k = keep_count(n, float(rng.choice(list(cfg.prune_ratios))))
+    frames = [*memory_frames(t, history, window), t]
+    return [goal_first(ro.goal_change[i], k, rng.random(n)) for i in frames]
+
+
+def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]], views=None):
+    """Teacher-forced logits `(T, V)` at the target positions of a batch of calls (memory + current
+    frame) and the target ids `(T,)`; `views` (one per item, see `pruned_view`) keeps only those
+    patches of a call's frames, at their unpruned positions when the model has `keep_positions`
+    (as a pruned call at inference)."""
     frame_lists = [(memory_frames(t, model.num_history, model.window_size), t) for _, t, _ in items]
     pixels = to_pixels([ro.frames[i] for (ro, _, _), (hist, t) in zip(items, frame_lists) for i in [*hist, t]])
     feats, _ = model.vision.encode(pixels.to(model.device))  # (F, N, Dv)
     tokens = model.mm_projector(feats)  # (F, N, H)
+    n = tokens.shape[1]
     emb = model.llm.get_input_embeddings()
-    seqs, labels, offset = [], [], 0
-    for (ro, t, chunk), (hist, _) in zip(items, frame_lists):
-        mem = tokens[offset : offset + len(hist)].flatten(0, 1) if hist else None
-        image = tokens[offset + len(hist)]
+    seqs, labels, positions, offset = [], [], [], 0
+    for j, ((ro, t, chunk), (hist, _)) in enumerate(zip(items, frame_lists)):
+        frames = tokens[offset : offset + len(hist) + 1]  # (f, N, H)
         offset += len(hist) + 1
+        keep = None if views is None else views[j]
+        kept = None
+        if keep is not None:
+            frames = [f[torch.as_tensor(i, device=f.device)] for f, i in zip(frames, keep)]
+            if model.keep_positions:
+                kept = {"image": (keep[-1], n)}
+                if hist:
+                    kept["memory"] = (np.concatenate([i + m * n for m, i in enumerate(keep[:-1])]), n * len(hist))
+        mem = torch.cat(list(frames[:-1])) if hist else None
         model.instruction = ro.instruction
-        prompt, _ = model.embed_prompt(model.prompt_text(True, bool(hist)), image, mem)  # (1, L, H)
+        prompt, _, offsets = model.embed_prompt(model.prompt_text(True, bool(hist)), frames[-1], mem, kept)
         target = torch.tensor(target_ids(model, chunk), device=model.device)
         seqs.append(torch.cat([prompt[0], emb(target[:-1])]))
         labels.append(torch.cat([torch.full((prompt.shape[1] - 1,), -100, device=model.device), target]))
+        positions.append(torch.cat([offsets, offsets[-1] + torch.arange(1, target.numel(), device=model.device)]))
     length = max(s.shape[0] for s in seqs)
     x = torch.stack([F.pad(s, (0, 0, 0, length - s.shape[0])) for s in seqs])  # (B, L, H), right-padded
     y = torch.stack([F.pad(lab, (0, length - lab.shape[0]), value=-100) for lab in labels])
+    pos = torch.stack(
+        [torch.cat([p, p[-1] + torch.arange(1, length - p.numel() + 1, device=p.device)]) for p in positions]
+    )
     # causal attention never looks right, so right padding needs no mask (and SDPA keeps its fused kernel)
-    hidden = model.llm.model(inputs_embeds=x).last_hidden_state  # (B, L, H)
+    hidden = model.llm.model(inputs_embeds=x, position_ids=pos).last_hidden_state  # (B, L, H)
     scored = y != -100  # the head runs on the target positions only
-    logits = model.llm.lm_head(hidden[scored])  # (T, V)
-    return F.cross_entropy(logits.float(), y[scored])
+    return model.llm.lm_head(hidden[scored]), y[scored]  # (T, V), (T,)
+
+
+def batch_loss(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]], views=None) -> torch.Tensor:
+    """Mean next-token loss on the target tokens (`target_logits`)."""
+    logits, targets = target_logits(model, items, views)
+    return F.cross_entropy(logits.float(), targets)
 
 
 def optimiser(model, cfg, steps: int):
@@ -186,7 +226,9 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
             order += rng.permutation(len(items)).tolist()
         batch = [items[i] for i in order[: cfg.batch_size]]
         del order[: cfg.batch_size]
-        loss = batch_loss(model, batch)
+        grid = (model.grid**2, model.num_history)
+        views = [pruned_view(ro, t, model.window_size, *grid, cfg, rng) for ro, t, _ in batch]
+        loss = batch_loss(model, batch, views)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -239,7 +281,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
         for index, stage in enumerate(cfg.stages):
             episodes = load_miniworld("train", int(stage.episodes), stage.style)
             search = stage.style == "goal"
-            data = [rollout(env, e, None, 1.0, rng, cfg, search) for e in episodes]
+            data = [rollout(env, e, None, 1.0, rng, cfg, search, model.grid) for e in episodes]
             bc_steps = math.ceil(float(cfg.bc_epochs) * sum(len(r.calls) for r in data) / int(cfg.batch_size))
             rounds_steps = [int(cfg.dagger_steps)] * int(cfg.dagger_rounds)
             optim = optimiser(model, cfg, bc_steps + sum(rounds_steps))  # one schedule for the stage
@@ -251,7 +293,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
                 if time.time() > deadline:
                     break
                 picks = np.sort(rng.choice(len(episodes), min(len(episodes), int(cfg.dagger_episodes)), replace=False))
-                data += [rollout(env, episodes[i], model, cfg.beta, rng, cfg, search) for i in picks]
+                data += [rollout(env, episodes[i], model, cfg.beta, rng, cfg, search, model.grid) for i in picks]
                 fit(model, data, steps, cfg, rng, log, deadline, optim)
                 rounds.append(evaluate(model, env, held_out))
                 checkpoint(index, stage.style, rounds, data)

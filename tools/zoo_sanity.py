@@ -1,6 +1,7 @@
 """Is the zoo agent a benchmark that can rank pruners? SR on held-out episodes when the agent sees
 everything, nothing (black frames), a random 10 % of the tokens, or an oracle's 10 % (the patches that
-change most when the goal object is removed from the scene, rendered both ways).
+change most when the goal object is removed from the scene, rendered both ways, then, where the goal
+covers fewer patches than the budget, the random pruner's own choice: random plus the goal).
 
     python tools/zoo_sanity.py zoo/streamvln_zoo_miniworld --style goal --episodes 100
 
@@ -26,7 +27,7 @@ from eval.metrics import aggregate  # noqa: E402
 from eval.run import run_episode  # noqa: E402
 from models.streamvln import StreamVLN  # noqa: E402
 from pruners import Pruner, Selection, TokenBatch, build_pruner  # noqa: E402
-from pruners._common import topk_lowest_index  # noqa: E402
+from pruners.random import random_scores  # noqa: E402
 
 
 def patch_change(with_goal: np.ndarray, without: np.ndarray, grid: int) -> np.ndarray:
@@ -38,9 +39,17 @@ def patch_change(with_goal: np.ndarray, without: np.ndarray, grid: int) -> np.nd
     return diff.reshape(grid, h // grid, grid, w // grid).sum(axis=(1, 3)).reshape(-1).astype(np.float64)
 
 
+def goal_first(change: np.ndarray, k: int, fill: np.ndarray) -> np.ndarray:
+    """The `k` patches to keep, ascending: those the goal object covers (`change` > 0), most changed
+    first (ties to the lower index), then the others by descending `fill` score."""
+    order = np.lexsort((np.arange(change.shape[0]), -np.asarray(fill, dtype=np.float64), -change))
+    return np.sort(order[:k])
+
+
 class OraclePruner(Pruner):
-    """Keeps, in every frame, the `k` patches whose pixels change most without the goal object (ties
-    to the lowest index); `frames` (current index, history indices) is set by the driver per call."""
+    """Keeps, in every frame, the `k` patches of `goal_first`: the goal object's patches, then the
+    others in the order of the `random` pruner with the same seed; `frames` (current index, history
+    indices) is set by the driver per call."""
 
     name = "oracle"
 
@@ -48,17 +57,18 @@ class OraclePruner(Pruner):
         super().__init__(**kwargs)
         self.changes, self.frames = changes, (0, [])
 
-    def _top(self, frame: int, k: int) -> torch.Tensor:
-        return topk_lowest_index(torch.as_tensor(self.changes[frame]), k).sort().values
+    def _top(self, frame: int, features: torch.Tensor, k: int) -> torch.Tensor:
+        fill = random_scores(features[None], self.seed)[0].cpu().numpy()  # (N,)
+        return torch.as_tensor(goal_first(self.changes[frame], k, fill), device=features.device)
 
     def _select(self, batch: TokenBatch) -> Selection:
         n = batch.features.shape[1]
         k = self.keep_for(n)
         current, history = self.frames
-        cur = self._top(current, k)[None]
+        cur = self._top(current, batch.features[0], k)[None]
         hist = None
         if batch.history is not None:
-            hist = torch.cat([self._top(f, k) + i * n for i, f in enumerate(history)])[None]
+            hist = torch.cat([self._top(f, batch.history[0, i], k) + i * n for i, f in enumerate(history)])[None]
         return Selection(current=cur, history=hist)
 
 
@@ -116,7 +126,7 @@ def sanity(
     env = MiniWorldVLN(image_size=size, success_distance=success_distance, max_steps=max_steps)
     eps = load_miniworld("val_unseen", episodes, style)
     changes: list[np.ndarray] = []
-    oracle = OraclePruner(changes, ratio=ratio)
+    oracle = OraclePruner(changes, ratio=ratio, seed=seed)
     record = model.visual_tokens
 
     def visual_tokens(current, history):
