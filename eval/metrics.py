@@ -93,6 +93,20 @@ def episode_metrics(
     }
 
 
+def standard_errors(records: Iterable[dict]) -> dict:
+    """Standard error of each `aggregate` mean: sample standard deviation (ddof 1) / sqrt(n), in the
+    mean's units (rates x100); empty for fewer than 2 episodes."""
+    records = list(records)
+    if len(records) < 2:
+        return {}
+    keys = [k for k, v in records[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    out = {}
+    for k in keys:
+        se = float(np.std([r[k] for r in records], ddof=1) / np.sqrt(len(records)))
+        out[k] = 100.0 * se if k in RATE_KEYS else se
+    return out
+
+
 def aggregate(records: Iterable[dict]) -> dict:
     """Plain means over episodes of every numeric metric; rates (`RATE_KEYS`) reported x100."""
     records = list(records)

@@ -114,6 +114,27 @@ def test_latex_and_csv(sweep, tmp_path):
     assert ne["git_commit"] == "abc" and ne["expected_episodes"] == "30"
 
 
+def test_standard_errors_in_csv_and_on_request_in_the_tables(sweep, tmp_path):
+    col = collect.collect([sweep])
+    paths = collect.write_outputs(col, tmp_path / "plain")
+    assert "±" not in paths["md"].read_text() and "\\pm" not in paths["tex"].read_text()
+    with open(paths["csv"]) as f:
+        rows = {(r["method"], r["ratio"], r["metric"]): r["stderr"] for r in csv.DictReader(f)}
+    # ours at 0.9: SR 1, 0 -> sd 0.7071 x 100 / sqrt 2 = 50; NE 2, 5 -> sd 2.1213 / sqrt 2 = 1.5
+    assert float(rows[("ours", "0.9", "SR")]) == pytest.approx(50.0)
+    assert float(rows[("ours", "0.9", "NE")]) == pytest.approx(1.5)
+    assert float(rows[("ours", "0.7", "SPL")]) == 0.0
+    paths = collect.write_outputs(col, tmp_path / "se", stderr=True)
+    md = paths["md"].read_text()
+    assert md_row(md, "Ours")[6:8] == ["**50.00** ± 50.00", "**25.00** ± 25.00"]
+    assert "Values ± standard error" in md
+    assert "\\textbf{50.00} $\\pm$ 50.00" in paths["tex"].read_text()
+    one = make_run(tmp_path / "one", "ours", 0.8, [record(0, 1, 0.5, 1, 1.0, 0.5)])
+    (run,) = collect.collect([one]).runs
+    md = collect.to_markdown(collect.build_tables(collect.collect([one])), [], stderr=True)
+    assert run.stderr == {} and md_row(md, "Ours")[1] == "**100.00**"  # one episode: no standard error
+
+
 def test_partial_run_recomputed_marked_and_not_ranked(sweep):
     make_run(sweep, "sparsevlm", 0.9, two((1, 0.9, 1, 0.5, 0.9), (1, 0.9, 1, 0.5, 0.9)), summary=False)
     col = collect.collect([sweep])

@@ -11,7 +11,8 @@ each column among the complete pruned runs is bold. A run without `summary.json`
 but with finished episodes is *partial*: its means are recomputed from the episode records and marked
 `*`. Failed runs, runs without episodes and sweep jobs without a folder are listed as missing. One
 table per dataset. Writes `table1.md`, `table1.tex` and `table1.csv` (long format: one row per run
-and metric) to `--out` (default: the input folder, or the common parent of several).
+and metric, with the standard error of each mean) to `--out` (default: the input folder, or the
+common parent of several); `--stderr` shows every value `± its standard error` in the tables too.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import yaml
 if __package__ in (None, ""):  # `python tools/collect.py`: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from eval.metrics import aggregate  # noqa: E402
+from eval.metrics import aggregate, standard_errors  # noqa: E402
 
 METRICS = {"SR": "success", "SPL": "spl", "OS": "oracle_success", "NE": "navigation_error", "nDTW": "ndtw"}
 LOWER_IS_BETTER = {"NE"}
@@ -58,6 +59,7 @@ CSV_FIELDS = (
     "keep",
     "metric",
     "value",
+    "stderr",
     "status",
     "episodes",
     "expected_episodes",
@@ -80,6 +82,7 @@ class Run:
     keep: int | None = None
     status: str = "missing"  # complete | partial | failed | missing
     metrics: dict = field(default_factory=dict)
+    stderr: dict = field(default_factory=dict)  # standard errors of the means, from the episode records
     episode_ids: frozenset | None = None
     episodes: int = 0
     expected: int | None = None
@@ -183,6 +186,7 @@ def load_run(folder: str | Path, warnings: list[str]) -> Run:
     run.episodes = len(records)
     if records:
         run.episode_ids = frozenset(str(r["episode_id"]) for r in records)
+        run.stderr = standard_errors(records)
     later = [f for f in (summary_path, *episode_files(folder)) if f.exists()]  # written after a failure: resumed
     failed = failed_path.exists() and all(failed_path.stat().st_mtime >= f.stat().st_mtime for f in later)
     of = f" of {run.expected}" if run.expected else ""
@@ -371,17 +375,24 @@ def build_tables(collection: Collection) -> list[Table]:
     return tables
 
 
-def _cell(table: Table, method: str, group: tuple, metric: str, bold: str, star: str, dash: str) -> str:
+def _cell(
+    table: Table, method: str, group: tuple, metric: str, bold: str, star: str, dash: str, pm: str | None = None
+) -> str:
+    """One value (bold if best, starred if partial), with ` <pm> <standard error>` when `pm` is given."""
     run = table.cells[(method, group)]
     if run is None or run.status not in USABLE or METRICS[metric] not in run.metrics:
         return dash
     text = f"{float(run.metrics[METRICS[metric]]):.2f}"
     if (method, group, metric) in table.bold:
         text = bold.format(text)
+    se = run.stderr.get(METRICS[metric])
+    if pm is not None and se is not None:
+        text += f" {pm} {se:.2f}"
     return text + (star if run.status == "partial" else "")
 
 
-def to_markdown(tables: list[Table], warnings: list[str]) -> str:
+def to_markdown(tables: list[Table], warnings: list[str], stderr: bool = False) -> str:
+    """The tables as Markdown (`stderr`: every value `± its standard error`)."""
     out = []
     for t in tables:
         head = ["Method"] + [f"{group_label(g)} {m}" for g in t.groups for m in METRICS]
@@ -393,10 +404,15 @@ def to_markdown(tables: list[Table], warnings: list[str]) -> str:
         ]
         for m in t.methods:
             row = [display_name(m)]
-            row += [_cell(t, m, g, name, "**{}**", "\\*", "–") for g in t.groups for name in METRICS]
+            row += [
+                _cell(t, m, g, name, "**{}**", "\\*", "–", "±" if stderr else None)
+                for g in t.groups
+                for name in METRICS
+            ]
             out.append("| " + " | ".join(row) + " |")
         units = ", ".join(f"{k} ({v})" for k, v in UNITS.items())
-        out += ["", f"{units}; NE lower is better, the rest higher; bold: best complete pruned run per column.", ""]
+        se = " Values ± standard error of the mean over episodes." if stderr else ""
+        out += ["", f"{units}; NE lower is better, the rest higher; bold: best complete pruned run per column.{se}", ""]
         out += ["- " + ("\\" + n if n.startswith("*") else n) for n in t.notes]
         out.append("")
     if warnings:
@@ -408,7 +424,8 @@ def _tex(text: str) -> str:
     return text.replace("\\", "\\textbackslash{}").replace("_", "\\_").replace("%", "\\%").replace("&", "\\&")
 
 
-def to_latex(tables: list[Table]) -> str:
+def to_latex(tables: list[Table], stderr: bool = False) -> str:
+    """The tables as LaTeX tabulars (`stderr`: every value `$\\pm$ its standard error`)."""
     out = []
     for t in tables:
         n = len(METRICS)
@@ -427,7 +444,8 @@ def to_latex(tables: list[Table]) -> str:
             "\\midrule",
         ]
         for m in t.methods:
-            cells = [_cell(t, m, g, name, "\\textbf{{{}}}", "$^{*}$", "--") for g in t.groups for name in METRICS]
+            pm = "$\\pm$" if stderr else None
+            cells = [_cell(t, m, g, name, "\\textbf{{{}}}", "$^{*}$", "--", pm) for g in t.groups for name in METRICS]
             out.append(_tex(display_name(m)) + " & " + " & ".join(cells) + " \\\\")
             if m == REFERENCE:
                 out.append("\\midrule")
@@ -441,6 +459,7 @@ def csv_rows(collection: Collection) -> list[dict]:
     for r in collection.runs:
         for name, key in METRICS.items():
             value = r.metrics.get(key) if r.status in USABLE else None
+            se = r.stderr.get(key) if r.status in USABLE else None
             rows.append(
                 {
                     "dataset": r.dataset,
@@ -449,6 +468,7 @@ def csv_rows(collection: Collection) -> list[dict]:
                     "keep": r.keep if r.keep is not None else "",
                     "metric": name,
                     "value": "" if value is None else float(value),
+                    "stderr": "" if se is None else float(se),
                     "status": r.status,
                     "episodes": r.episodes,
                     "expected_episodes": r.expected if r.expected is not None else "",
@@ -460,14 +480,15 @@ def csv_rows(collection: Collection) -> list[dict]:
     return rows
 
 
-def write_outputs(collection: Collection, out: str | Path) -> dict[str, Path]:
-    """Write `table1.md`, `table1.tex` and `table1.csv` to `out`; returns their paths."""
+def write_outputs(collection: Collection, out: str | Path, stderr: bool = False) -> dict[str, Path]:
+    """Write `table1.md`, `table1.tex` (with standard errors if `stderr`) and `table1.csv` (always
+    with a `stderr` column) to `out`; returns their paths."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tables = build_tables(collection)
     paths = {"md": out / "table1.md", "tex": out / "table1.tex", "csv": out / "table1.csv"}
-    paths["md"].write_text(to_markdown(tables, collection.warnings))
-    paths["tex"].write_text(to_latex(tables))
+    paths["md"].write_text(to_markdown(tables, collection.warnings, stderr))
+    paths["tex"].write_text(to_latex(tables, stderr))
     with open(paths["csv"], "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         writer.writeheader()
@@ -479,6 +500,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("paths", nargs="+", help="a multirun folder, or one or more run folders")
     parser.add_argument("--out", help="output folder (default: the input folder, or the common parent of several)")
+    parser.add_argument("--stderr", action="store_true", help="show every value ± its standard error over episodes")
     args = parser.parse_args(argv)
     collection = collect(args.paths)
     if args.out:
@@ -489,7 +511,7 @@ def main(argv: list[str] | None = None) -> None:
         out = Path(os.path.commonpath([str(Path(p).resolve()) for p in args.paths]))
     for w in collection.warnings:
         print(f"warning: {w}", file=sys.stderr)
-    paths = write_outputs(collection, out)
+    paths = write_outputs(collection, out, args.stderr)
     print(paths["md"].read_text())
     print("wrote " + ", ".join(str(p) for p in paths.values()))
 
