@@ -357,3 +357,20 @@ def test_inline_steps_equal_worker_thread_steps(server):
             if threaded["done"]:
                 break
         assert inline.get("/health").json()["sessions"] == 1
+
+
+@pytest.mark.parametrize("client", ["stdlib", "httpx"])
+def test_bench_serve_runs_both_clients_and_checks_actions(client, capsys):
+    from tools import bench_serve
+
+    argv = ["--pruners", "none", "--requests", "3", "--repeats", "1", "--warmup", "1", "--frames", "synthetic"]
+    threads = torch.get_num_threads()
+    try:
+        bench_serve.main([*argv, "--image-size", "32", "--in-process", "--client", client])
+    finally:
+        torch.set_num_threads(threads)  # main() sets its own
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.startswith("| none |"))
+    assert f"{client} client" in out and len(row.split("|")) == 13
+    with pytest.raises(ValueError, match="client must be"):
+        bench_serve.Client("http://127.0.0.1:1", "curl")

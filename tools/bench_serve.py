@@ -13,11 +13,15 @@ the agent time the server reports (transport, routing, image decode, JSON); "in 
 inside the server's handler (body read, decode, thread hand-off); "/step - direct": each request
 minus the same request made directly. The server runs in its own process, as deployed
 (`--in-process`: on a thread of this one), seeded like the direct backend, so both hold the same weights.
+The client keeps one connection open: the standard library's `http.client` (`--client stdlib`, the
+least client-side work) or `httpx` (`--client httpx`, as `tools/robot_client.py`).
 """
 
 from __future__ import annotations
 
 import argparse
+import http.client
+import json
 import os
 import platform
 import socket
@@ -71,7 +75,42 @@ def config(overrides: list[str]):
         return compose(config_name="serve", overrides=overrides)
 
 
-def lockstep_pass(backend, client: httpx.Client, frames: list[np.ndarray], bodies: list[bytes], flip: int):
+class Client:
+    """One keep-alive connection to the server: `request(method, path, body, content_type) -> JSON`."""
+
+    def __init__(self, url: str, kind: str):
+        if kind not in ("stdlib", "httpx"):
+            raise ValueError(f"client must be 'stdlib' or 'httpx', got {kind!r}")
+        self.kind = kind
+        if kind == "httpx":
+            self.conn = httpx.Client(base_url=url, timeout=120)
+        else:
+            host, port = url.removeprefix("http://").rsplit(":", 1)
+            self.conn = http.client.HTTPConnection(host, int(port), timeout=120)
+
+    def request(self, method: str, path: str, body: bytes | dict | None = None, content_type: str = "") -> dict:
+        if isinstance(body, dict):
+            body, content_type = json.dumps(body).encode(), "application/json"
+        headers = {"content-type": content_type} if content_type else {}
+        if self.kind == "httpx":
+            resp = self.conn.request(method, path, content=body, headers=headers)
+            status, data = resp.status_code, resp.content
+        else:
+            self.conn.request(method, path, body=body, headers=headers)
+            resp = self.conn.getresponse()
+            status, data = resp.status, resp.read()
+        if status >= 400:
+            raise RuntimeError(f"{method} {path}: HTTP {status}: {data[:200]!r}")
+        return json.loads(data)
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.conn.close()
+
+
+def lockstep_pass(backend, client: Client, frames: list[np.ndarray], bodies: list[bytes], flip: int):
     """Each frame once through `StreamingAgent.step` and once through `/step`, back to back (which
     goes first alternates), both sessions in lockstep and renewed after each STOP. Rows: direct ms,
     round-trip ms, server-handler ms, server-agent ms."""
@@ -81,8 +120,8 @@ def lockstep_pass(backend, client: httpx.Client, frames: list[np.ndarray], bodie
         if agent is None or agent.done:
             agent = StreamingAgent(backend, INSTRUCTION, "chunk")
             if sid is not None:
-                client.delete(f"/sessions/{sid}")
-            sid = client.post("/sessions", json={"instruction": INSTRUCTION, "mode": "chunk"}).json()["session_id"]
+                client.request("DELETE", f"/sessions/{sid}")
+            sid = client.request("POST", "/sessions", {"instruction": INSTRUCTION, "mode": "chunk"})["session_id"]
         for first in (True, False):
             if first == bool((i + flip) % 2):
                 start = time.perf_counter()
@@ -90,12 +129,12 @@ def lockstep_pass(backend, client: httpx.Client, frames: list[np.ndarray], bodie
                 direct_ms = (time.perf_counter() - start) * 1e3
             else:
                 start = time.perf_counter()
-                res = client.post(f"/sessions/{sid}/step", content=body, headers={"content-type": kind}).json()
+                res = client.request("POST", f"/sessions/{sid}/step", body, kind)
                 rtt = (time.perf_counter() - start) * 1e3
         if res["actions"] != direct.actions:
             raise RuntimeError(f"request {i}: /step gave {res['actions']}, StreamingAgent.step {direct.actions}")
         rows.append((direct_ms, rtt, res["server_ms"], res["latency_ms"]))
-    client.delete(f"/sessions/{sid}")
+    client.request("DELETE", f"/sessions/{sid}")
     return np.array(rows)
 
 
@@ -140,7 +179,7 @@ def bench(pruner: str, args, frames: list[np.ndarray], bodies: list[bytes]) -> d
         backend, server = app.state.sessions.backend, ServerThread(app)
     else:
         backend, server = build_backend(cfg), server_process(overrides(pruner, args), args.threads)
-    with server as url, httpx.Client(base_url=url, timeout=120) as client:
+    with server as url, Client(url, args.client) as client:
         lockstep_pass(backend, client, frames[: args.warmup], bodies[: args.warmup], 0)
         rows = np.concatenate([lockstep_pass(backend, client, frames, bodies, r) for r in range(args.repeats)])
     direct, rtt, server_ms, agent_ms = rows.T
@@ -188,6 +227,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--image-size", type=int, default=224)
     p.add_argument("--format", choices=["png", "jpeg"], default="png", help="frame encoding on the wire")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    p.add_argument("--client", choices=["stdlib", "httpx"], default="stdlib", help="the benchmark's HTTP client")
     p.add_argument("--inline", action="store_true", help="serve.model_thread=false: steps run on the event loop")
     p.add_argument(
         "--in-process", action="store_true", help="server on a thread of this process (default: its own process)"
@@ -203,7 +243,7 @@ def main(argv: list[str] | None = None) -> None:
         f"tiny StreamVLN, chunk mode, {args.requests} requests x {args.repeats} passes, {args.frames} frames "
         f"{args.image_size}x{args.image_size} {args.format.upper()} ({kib:.0f} KiB), "
         f"server {'thread in the client process' if args.in_process else 'in its own process'}, "
-        f"steps {'inline on the event loop' if args.inline else 'on a worker thread'}, "
+        f"steps {'inline on the event loop' if args.inline else 'on a worker thread'}, {args.client} client, "
         f"torch {torch.__version__} with {args.threads} thread(s), {platform.processor() or platform.machine()}\n"
     )
     print("| " + " | ".join(c[1] for c in COLUMNS) + " |")
