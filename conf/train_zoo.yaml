@@ -1,5 +1,6 @@
 # python tools/train_zoo.py  (the model-zoo agent; see tools/train_zoo.py)
 preset: zoo_miniworld
+init: null                 # a checkpoint folder to fine-tune (with the preset's backend settings); null: random init
 seed: 0
 out: zoo/streamvln_zoo_miniworld
 stages:                    # curriculum, in order: episodes from the train split of each style
@@ -13,8 +14,9 @@ dagger_rounds: 4
 dagger_episodes: 300
 dagger_steps: 1000         # updates per DAgger round, on the union of all rollouts so far
 beta: 0.3                  # expert's share of executed actions in DAgger rollouts
-prune_fraction: 0.5        # share of training calls that see only some patches per frame (at their unpruned
+prune_fraction: 0.0        # share of training calls that see only some patches per frame (at their unpruned
 prune_ratios: [0.7, 0.8, 0.9]  # positions): the goal object's patches, then random ones, at one of these ratios
+                           # (0.5 was tried: BENCHMARKS.md, model-zoo section; 0 reproduces the shipped agent)
 batch_size: 32
 lr: 2.0e-3
 weight_decay: 0.01

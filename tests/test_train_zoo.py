@@ -206,6 +206,7 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
             "batch_size": 4,
             "threads": 1,
             "tracker": "none",
+            "prune_fraction": 0.5,  # the pruned-view path too
         }
     )
     del cfg["hydra"]
@@ -215,3 +216,9 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
     assert saved["config"]["dagger_steps"] == 1
     model = StreamVLN.from_pretrained(str(tmp_path), dtype="float32")
     assert (model.grid, model.window_size) == (8, 4)
+    assert model.keep_positions is True
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    cfg.merge_with({"init": str(tmp_path), "lr": 0.0})  # fine-tune at learning rate 0: the same weights
+    train(cfg, tmp_path / "again")
+    again = StreamVLN.from_pretrained(str(tmp_path / "again"), dtype="float32")
+    assert all(torch.equal(v, again.state_dict()[k]) for k, v in before.items())  # starts from the checkpoint

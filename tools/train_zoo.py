@@ -38,7 +38,7 @@ if __package__ in (None, ""):
 from eval.envs.miniworld import Landmark, MiniWorldVLN, _goal_point, _heading, load_miniworld  # noqa: E402
 from eval.metrics import aggregate  # noqa: E402
 from eval.run import run_episode  # noqa: E402
-from models.streamvln import ACTIONS, StreamVLN, history_indices  # noqa: E402
+from models.streamvln import ACTIONS, PRESETS, StreamVLN, history_indices  # noqa: E402
 from models.vision import to_pixels  # noqa: E402
 from pruners.budget import keep_count  # noqa: E402
 from tools.zoo_sanity import GoalRemoved, goal_first, patch_change  # noqa: E402
@@ -256,7 +256,10 @@ def train(cfg: DictConfig, out: Path) -> dict:
     rng = np.random.default_rng(cfg.seed)
     start = time.time()
     deadline = start + 60 * float(cfg.max_minutes)
-    model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed)
+    if cfg.get("init"):  # fine-tune a checkpoint, with the preset's backend settings
+        model = StreamVLN.from_pretrained(str(cfg.init), dtype="float32", **PRESETS[cfg.preset].get("model", {}))
+    else:
+        model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed)
     size = model.vision.config.image_size
     env = MiniWorldVLN(image_size=size, success_distance=float(cfg.success_distance), max_steps=int(cfg.max_steps))
     logger, step = _logger(cfg, out), [0]
@@ -289,11 +292,14 @@ def train(cfg: DictConfig, out: Path) -> dict:
             held_out = load_miniworld("val_unseen", int(cfg.eval_episodes), stage.style)
             rounds = [evaluate(model, env, held_out)]  # round 0: behaviour cloning
             checkpoint(index, stage.style, rounds, data)
+            collect_s = 0.0  # the last round's rollout time: no round starts that could not train after them
             for steps in rounds_steps:
-                if time.time() > deadline:
+                if time.time() + collect_s > deadline:
                     break
+                begun = time.time()
                 picks = np.sort(rng.choice(len(episodes), min(len(episodes), int(cfg.dagger_episodes)), replace=False))
                 data += [rollout(env, episodes[i], model, cfg.beta, rng, cfg, search, model.grid) for i in picks]
+                collect_s = time.time() - begun
                 fit(model, data, steps, cfg, rng, log, deadline, optim)
                 rounds.append(evaluate(model, env, held_out))
                 checkpoint(index, stage.style, rounds, data)
