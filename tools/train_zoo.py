@@ -177,10 +177,8 @@ def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]],
         kept = None
         if keep is not None:
             frames = [f[torch.as_tensor(i, device=f.device)] for f, i in zip(frames, keep)]
-            if model.keep_positions:
-                kept = {"image": (keep[-1], n)}
-                if hist:
-                    kept["memory"] = (np.concatenate([i + m * n for m, i in enumerate(keep[:-1])]), n * len(hist))
+            memory = np.concatenate([i + m * n for m, i in enumerate(keep[:-1])]) if hist else None
+            kept = model.kept_layout({"kept_current": keep[-1], "kept_history": memory}, hist)
         mem = torch.cat(list(frames[:-1])) if hist else None
         model.instruction = ro.instruction
         prompt, _, offsets = model.embed_prompt(model.prompt_text(True, bool(hist)), frames[-1], mem, kept)
