@@ -93,13 +93,18 @@ def episode_metrics(
     }
 
 
+def _numeric_keys(record: dict) -> list[str]:
+    """The keys of a record whose values are numbers (booleans excluded): the metrics to average."""
+    return [k for k, v in record.items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+
+
 def standard_errors(records: Iterable[dict]) -> dict:
     """Standard error of each `aggregate` mean: sample standard deviation (ddof 1) / sqrt(n), in the
     mean's units (rates x100); empty for fewer than 2 episodes."""
     records = list(records)
     if len(records) < 2:
         return {}
-    keys = [k for k, v in records[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    keys = _numeric_keys(records[0])
     out = {}
     for k in keys:
         se = float(np.std([r[k] for r in records], ddof=1) / np.sqrt(len(records)))
@@ -112,7 +117,7 @@ def aggregate(records: Iterable[dict]) -> dict:
     records = list(records)
     if not records:
         return {"episodes": 0}
-    keys = [k for k, v in records[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    keys = _numeric_keys(records[0])
     out = {"episodes": len(records)}
     for k in keys:
         mean = float(np.mean([r[k] for r in records]))
