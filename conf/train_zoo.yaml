@@ -21,7 +21,9 @@ batch_size: 32
 lr: 2.0e-3
 weight_decay: 0.01
 eval_episodes: 50
-threads: 2
+threads: 2                 # torch threads of the training process
+workers: 1                 # processes for rollouts and held-out checks (one thread each); 1: in this process
+device: cpu                # training device (rollout workers always run on the CPU)
 max_minutes: 90
 tracker: wandb             # wandb (offline) | none
 

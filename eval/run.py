@@ -173,6 +173,8 @@ def _evaluate(cfg: DictConfig, out: Path, rank: int, world: int) -> dict:
         device = f"cuda:{os.environ.get('LOCAL_RANK', rank)}"
     agent = build_agent(cfg, device)
     env_cfg = OmegaConf.to_container(cfg.env, resolve=True)
+    if "image_size" in env_cfg and env_cfg["image_size"] is None:  # frames at the model's input size
+        env_cfg["image_size"] = int(agent.vision.config.image_size)
     env = build_env(env_cfg.pop("name"), **env_cfg)
     log = RunLog(out) if world == 1 else RunLog(out, name=f"episodes.rank{rank}.jsonl")
     done = log.done_ids() | (RunLog(out).done_ids() if world > 1 else set())

@@ -42,6 +42,28 @@ def test_the_default_is_the_embedded_miniworld_benchmark():
     assert cfg.logger.mode == "offline"
 
 
+def test_the_env_takes_its_protocol_from_the_dataset_and_its_frame_size_from_the_model(tmp_path, monkeypatch):
+    goal = config("dataset=miniworld_goal")
+    assert (goal.env.success_distance, goal.env.max_steps) == (1.0, 120)
+    assert (config().env.success_distance, config().env.max_steps) == (3.0, 500)  # r2r_sample: VLN-CE's
+    assert config("dataset=miniworld_goal", "env.success_distance=2.5").env.success_distance == 2.5
+    import eval.run
+
+    built = {}
+
+    def capture(name, **kwargs):
+        built.update(kwargs)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(eval.run, "build_env", capture)
+    with pytest.raises(RuntimeError, match="stop here"):
+        evaluate(config("model.preset=tiny"), tmp_path)
+    assert built["image_size"] == 384  # the tiny preset's SigLIP input
+    with pytest.raises(RuntimeError, match="stop here"):
+        evaluate(config("env.image_size=96"), tmp_path / "b")
+    assert built["image_size"] == 96
+
+
 def test_run_writes_records_and_resumes(tmp_path):
     cfg = config("pruner=ours", "ratio=0.9", "model.max_new_tokens=4")
     summary = evaluate(cfg, tmp_path)

@@ -222,3 +222,36 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
     train(cfg, tmp_path / "again")
     again = StreamVLN.from_pretrained(str(tmp_path / "again"), dtype="float32")
     assert all(torch.equal(v, again.state_dict()[k]) for k, v in before.items())  # starts from the checkpoint
+
+
+def test_rollouts_and_checks_in_worker_processes_equal_those_in_process():
+    from eval.envs.miniworld import load_miniworld
+    from tools.train_zoo import Workers, evaluate, rollout_seed
+
+    env, _ = _goal_env()
+    episodes = load_miniworld("train", 3, "goal")
+    cfg = OmegaConf.create({"max_steps": 8, "chunk": 4, "teacher_stop": 0.5, "prune_fraction": 0.5})
+    env.max_steps = 8
+    model = StreamVLN.from_preset("zoo_miniworld", seed=0)
+    tasks = [("rollout", e, 0.5, rollout_seed(0, 0, 1, i), True, model.grid) for i, e in enumerate(episodes)]
+    with pytest.raises(ValueError, match="workers must be >= 1, got 0"):
+        Workers(0, env, cfg, 1)
+    here, there = Workers(1, env, cfg, 1).map(model, tasks), Workers(2, env, cfg, 1).map(model, tasks)
+    for a, b in zip(here, there, strict=True):
+        assert a.instruction == b.instruction and a.calls == b.calls
+        assert np.array_equal(a.frames, b.frames) and np.array_equal(a.goal_change, b.goal_change)
+    assert evaluate(model, Workers(1, env, cfg, 1), episodes) == evaluate(model, Workers(2, env, cfg, 1), episodes)
+
+
+def test_the_sanity_check_gives_the_same_means_in_worker_processes(tmp_path):
+    from tools.make_tiny_checkpoint import save_streamvln
+    from tools.zoo_sanity import sanity
+
+    _goal_env()
+    save_streamvln(StreamVLN.from_preset("zoo_miniworld", seed=0), tmp_path, tower="stprune/siglip-zoo_miniworld")
+    args = (str(tmp_path), "goal", 3, 0.9, 1.0, 5)
+    with pytest.raises(ValueError, match="modes must be a non-empty subset of full, blind, random, oracle"):
+        sanity(*args, modes=("full", "best"))
+    alone = sanity(*args, modes=("blind", "oracle"))
+    assert list(alone) == ["blind", "oracle"] and alone["blind"]["episodes"] == 3
+    assert sanity(*args, modes=("blind", "oracle"), workers=2) == alone

@@ -20,8 +20,10 @@ to `out`, curves to wandb (offline).
 
 from __future__ import annotations
 
+import copy
 import json
 import math
+import multiprocessing
 import sys
 import time
 from dataclasses import dataclass, field
@@ -238,10 +240,55 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
     model.eval()
 
 
-def evaluate(model: StreamVLN, env, episodes) -> dict:
-    """Means (rates x100) of the agent's own rollouts (greedy decoding)."""
+_WORKER: dict = {}  # a worker's env, model copy and config (`Workers`)
+
+
+def _start(model: StreamVLN | None, env: MiniWorldVLN | dict, cfg, threads: int) -> None:
+    torch.set_num_threads(threads)
+    env = env if isinstance(env, MiniWorldVLN) else MiniWorldVLN(**env)
+    _WORKER.update(model=model, env=env, cfg=cfg)
+
+
+def _work(task: tuple) -> Rollout | dict:
+    """One task: `("eval", episode)` -> `run_episode`'s record (greedy decoding); `("rollout",
+    episode, beta, seed, search, grid)` -> `rollout` with its own generator seeded by `seed`."""
+    model, env, cfg = _WORKER["model"], _WORKER["env"], _WORKER["cfg"]
     with torch.no_grad():
-        return aggregate([run_episode(model, env, e) for e in episodes])
+        if task[0] == "eval":
+            return run_episode(model, env, task[1])
+        _, episode, beta, seed, search, grid = task
+        return rollout(env, episode, model, beta, np.random.default_rng(seed), cfg, search, grid)
+
+
+class Workers:
+    """Runs rollouts and held-out episodes in `n` spawned processes (one torch thread each, its own
+    env and a CPU copy of the current model), or in this process when `n` is 1; results come in task
+    order, and each rollout draws from its own seed, so they do not depend on `n`."""
+
+    def __init__(self, n: int, env: MiniWorldVLN, cfg, threads: int):
+        if n < 1:
+            raise ValueError(f"workers must be >= 1, got {n}")
+        self.n, self.env, self.cfg, self.threads = n, env, cfg, threads
+        self.spec = dict(image_size=env.image_size, success_distance=env.success_distance, max_steps=env.max_steps)
+
+    def map(self, model: StreamVLN | None, tasks: list[tuple]) -> list:
+        if self.n == 1 or len(tasks) < 2:
+            _start(model, self.env, self.cfg, self.threads)
+            return [_work(t) for t in tasks]
+        cpu = None if model is None else copy.deepcopy(model).to("cpu")
+        ctx = multiprocessing.get_context("spawn")  # fresh interpreters: no forked OpenMP or CUDA state
+        with ctx.Pool(min(self.n, len(tasks)), _start, (cpu, self.spec, self.cfg, 1)) as pool:
+            return pool.map(_work, tasks, chunksize=1)
+
+
+def rollout_seed(seed: int, *path: int) -> np.random.SeedSequence:
+    """The generator seed of one rollout, from the run's seed and its (stage, round, episode) index."""
+    return np.random.SeedSequence([int(seed), *map(int, path)])
+
+
+def evaluate(model: StreamVLN, workers: Workers, episodes) -> dict:
+    """Means (rates x100) of the agent's own rollouts (greedy decoding)."""
+    return aggregate(workers.map(model, [("eval", e) for e in episodes]))
 
 
 def train(cfg: DictConfig, out: Path) -> dict:
@@ -254,12 +301,15 @@ def train(cfg: DictConfig, out: Path) -> dict:
     rng = np.random.default_rng(cfg.seed)
     start = time.time()
     deadline = start + 60 * float(cfg.max_minutes)
+    device = str(cfg.get("device", "cpu"))
     if cfg.get("init"):  # fine-tune a checkpoint, with the preset's backend settings
         model = StreamVLN.from_pretrained(str(cfg.init), dtype="float32", **PRESETS[cfg.preset].get("model", {}))
     else:
         model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed)
+    model.to(device)
     size = model.vision.config.image_size
     env = MiniWorldVLN(image_size=size, success_distance=float(cfg.success_distance), max_steps=int(cfg.max_steps))
+    workers = Workers(int(cfg.get("workers", 1)), env, cfg, int(cfg.threads))
     logger, step = _logger(cfg, out), [0]
     report = {"stages": [], "config": OmegaConf.to_container(cfg)}
 
@@ -282,24 +332,34 @@ def train(cfg: DictConfig, out: Path) -> dict:
         for index, stage in enumerate(cfg.stages):
             episodes = load_miniworld("train", int(stage.episodes), stage.style)
             search = stage.style == "goal"
-            data = [rollout(env, e, None, 1.0, rng, cfg, search, model.grid) for e in episodes]
+            data = workers.map(
+                None,
+                [
+                    ("rollout", e, 1.0, rollout_seed(cfg.seed, index, 0, i), search, model.grid)
+                    for i, e in enumerate(episodes)
+                ],
+            )
             bc_steps = math.ceil(float(cfg.bc_epochs) * sum(len(r.calls) for r in data) / int(cfg.batch_size))
             rounds_steps = [int(cfg.dagger_steps)] * int(cfg.dagger_rounds)
             optim = optimiser(model, cfg, bc_steps + sum(rounds_steps))  # one schedule for the stage
             fit(model, data, bc_steps, cfg, rng, log, deadline, optim)
             held_out = load_miniworld("val_unseen", int(cfg.eval_episodes), stage.style)
-            rounds = [evaluate(model, env, held_out)]  # round 0: behaviour cloning
+            rounds = [evaluate(model, workers, held_out)]  # round 0: behaviour cloning
             checkpoint(index, stage.style, rounds, data)
             collect_s = 0.0  # the last round's rollout time: no round starts that could not train after them
-            for steps in rounds_steps:
+            for r, steps in enumerate(rounds_steps, start=1):
                 if time.time() + collect_s > deadline:
                     break
                 begun = time.time()
                 picks = np.sort(rng.choice(len(episodes), min(len(episodes), int(cfg.dagger_episodes)), replace=False))
-                data += [rollout(env, episodes[i], model, cfg.beta, rng, cfg, search, model.grid) for i in picks]
+                tasks = [
+                    ("rollout", episodes[i], cfg.beta, rollout_seed(cfg.seed, index, r, i), search, model.grid)
+                    for i in picks
+                ]
+                data += workers.map(model, tasks)
                 collect_s = time.time() - begun
                 fit(model, data, steps, cfg, rng, log, deadline, optim)
-                rounds.append(evaluate(model, env, held_out))
+                rounds.append(evaluate(model, workers, held_out))
                 checkpoint(index, stage.style, rounds, data)
     finally:
         if logger is not None:

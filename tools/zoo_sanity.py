@@ -112,19 +112,25 @@ class Observed:
         return getattr(self.env, name)
 
 
-def sanity(
+MODES = ("full", "blind", "random", "oracle")
+
+
+def _records(
     checkpoint: str,
     style: str,
     episodes: int,
     ratio: float,
     success_distance: float,
-    max_steps: int = 200,
-    seed: int = 0,
-):
+    max_steps: int,
+    seed: int,
+    modes: tuple[str, ...],
+    part: tuple[int, int] = (0, 1),
+) -> dict[str, list[dict]]:
+    """Per-mode episode records of the held-out episodes `part[0]::part[1]`."""
     model = StreamVLN.from_pretrained(checkpoint, dtype="float32")
     size = model.vision.config.image_size
     env = MiniWorldVLN(image_size=size, success_distance=success_distance, max_steps=max_steps)
-    eps = load_miniworld("val_unseen", episodes, style)
+    eps = load_miniworld("val_unseen", episodes, style)[part[0] :: part[1]]
     changes: list[np.ndarray] = []
     oracle = OraclePruner(changes, ratio=ratio, seed=seed)
     record = model.visual_tokens
@@ -142,11 +148,47 @@ def sanity(
     }
     out = {}
     with torch.no_grad():
-        for mode, pruner in pruners.items():
-            model.set_pruner(pruner)
+        for mode in modes:
+            model.set_pruner(pruners[mode])
             wrapped = Observed(env, mode, changes, model.grid)
-            out[mode] = aggregate([run_episode(model, wrapped, e) for e in eps])
+            out[mode] = [run_episode(model, wrapped, e) for e in eps]
     return out
+
+
+def _shard(args: tuple) -> dict[str, list[dict]]:
+    torch.set_num_threads(1)
+    return _records(*args)
+
+
+def sanity(
+    checkpoint: str,
+    style: str,
+    episodes: int,
+    ratio: float,
+    success_distance: float,
+    max_steps: int = 200,
+    seed: int = 0,
+    modes: tuple[str, ...] = MODES,
+    workers: int = 1,
+) -> dict[str, dict]:
+    """Means (rates x100) per mode over the first `episodes` held-out episodes; with `workers` > 1 the
+    episodes are split over that many spawned processes (one torch thread each; same results)."""
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise ValueError(f"modes must be a non-empty subset of {', '.join(MODES)}, got {list(modes)}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    args = (checkpoint, style, episodes, ratio, success_distance, max_steps, seed, tuple(modes))
+    n = min(workers, episodes)
+    if n == 1:
+        parts = [_records(*args)]
+    else:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(n) as pool:
+            parts = pool.map(_shard, [(*args, (i, n)) for i in range(n)])
+    total = sum(len(p[modes[0]]) for p in parts)  # part i holds episodes i, i + n, ...: back in episode order
+    return {m: aggregate([parts[i % n][m][i // n] for i in range(total)]) for m in modes}
 
 
 def main() -> None:
@@ -157,11 +199,23 @@ def main() -> None:
     ap.add_argument("--ratio", type=float, default=0.9)
     ap.add_argument("--success-distance", type=float, default=1.0)
     ap.add_argument("--max-steps", type=int, default=200, help="per episode (an agent that never stops costs 500)")
+    ap.add_argument("--modes", default=",".join(MODES), help="comma-separated subset of " + ", ".join(MODES))
+    ap.add_argument("--workers", type=int, default=1, help="processes (one torch thread each)")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args()
     if args.episodes < 1:
         raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
-    res = sanity(args.checkpoint, args.style, args.episodes, args.ratio, args.success_distance, args.max_steps)
+    modes = tuple(m for m in args.modes.split(",") if m)
+    res = sanity(
+        args.checkpoint,
+        args.style,
+        args.episodes,
+        args.ratio,
+        args.success_distance,
+        args.max_steps,
+        modes=modes,
+        workers=args.workers,
+    )
     print(
         f"{args.episodes} val_unseen {args.style} episodes, greedy decoding, success within {args.success_distance:g} m"
     )
@@ -173,8 +227,9 @@ def main() -> None:
             f"| {mode} | {sr:.1f} ± {se:.1f} | {m['spl']:.1f} | {m['oracle_success']:.1f} | "
             f"{m['navigation_error']:.2f} | {m['ndtw']:.1f} | {m['steps_taken']:.1f} |"
         )
-    gap = res["oracle"]["success"] - res["random"]["success"]
-    print(f"oracle - random: {gap:+.1f} SR points ({'passes' if gap >= 10 else 'fails'} the >= 10 check)")
+    if {"oracle", "random"} <= set(res):
+        gap = res["oracle"]["success"] - res["random"]["success"]
+        print(f"oracle - random: {gap:+.1f} SR points ({'passes' if gap >= 10 else 'fails'} the >= 10 check)")
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=2))
 

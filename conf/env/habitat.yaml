@@ -11,5 +11,5 @@ agent_height: 1.5     # RxR-CE challenge config: 0.88
 agent_radius: 0.1     # RxR-CE challenge config: 0.18
 allow_sliding: true   # RxR-CE challenge config: false
 gpu_device_id: ${oc.decode:${oc.env:LOCAL_RANK,0}}   # rendering GPU: torchrun's LOCAL_RANK, else 0
-max_steps: 500
-success_distance: 3.0
+max_steps: ${oc.select:dataset.max_steps,500}               # the dataset's protocol where it sets one, else VLN-CE's
+success_distance: ${oc.select:dataset.success_distance,3.0}  # m; likewise

@@ -1,5 +1,5 @@
 # Blind stand-in for VLN-CE (eval/envs/kinematic.py): real episodes, synthetic frames, no walls.
 name: kinematic
-max_steps: 500
-image_size: 224
-success_distance: 3.0
+max_steps: ${oc.select:dataset.max_steps,500}               # the dataset's protocol where it sets one, else VLN-CE's
+image_size: null   # frame side (px); null: the model's input size (zoo agent 112, SigLIP-so400m 384)
+success_distance: ${oc.select:dataset.success_distance,3.0}  # m; likewise
