@@ -1,5 +1,7 @@
 # python tools/train_zoo.py  (the model-zoo agent; see tools/train_zoo.py)
 preset: zoo_miniworld
+vision: {}                 # tower shape over the preset's, e.g. {num_hidden_layers: 1}
+model: {}                  # backend settings over the preset's, e.g. {vision_window: 1} (local attention)
 init: null                 # a checkpoint folder to fine-tune (with the preset's backend settings); null: random init
 seed: 0
 out: zoo/streamvln_zoo_miniworld
@@ -22,7 +24,7 @@ lr: 2.0e-3
 weight_decay: 0.01
 eval_episodes: 50
 threads: 2                 # torch threads of the training process
-workers: 1                 # processes for rollouts and held-out checks (one thread each); 1: in this process
+workers: 2                 # processes for rollouts and held-out checks (one thread each); 1: in this process
 device: cpu                # training device (rollout workers always run on the CPU)
 max_minutes: 90
 tracker: wandb             # wandb (offline) | none

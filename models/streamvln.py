@@ -179,6 +179,7 @@ class StreamVLN(nn.Module):
         kv_cache: bool = True,
         prune_at: str = "pre_projector",
         keep_positions: bool = False,
+        vision_window: int | None = None,
     ):
         super().__init__()
         if spatial_pool not in ("bilinear", "none"):
@@ -186,7 +187,8 @@ class StreamVLN(nn.Module):
         if prune_at not in ("pre_projector", "post_projector"):
             raise ValueError(f"prune_at must be 'pre_projector' or 'post_projector', got {prune_at!r}")
         self.prune_at = prune_at
-        self.vision = SiglipTower(vision_config)
+        self.vision = SiglipTower(vision_config, window=vision_window)
+        self.vision_window = vision_window
         self.mm_projector = nn.Sequential(
             nn.Linear(vision_config.hidden_size, llm_config.hidden_size),
             nn.GELU(),
@@ -206,15 +208,19 @@ class StreamVLN(nn.Module):
         self.reset("")
 
     @classmethod
-    def from_preset(cls, preset: str = "tiny", seed: int = 0, pruner: Pruner | None = None, **kwargs) -> "StreamVLN":
+    def from_preset(
+        cls, preset: str = "tiny", seed: int = 0, pruner: Pruner | None = None, vision: dict | None = None, **kwargs
+    ) -> "StreamVLN":
         """Random-init model of a named size (`tiny`, `small`, `full`, `zoo_miniworld`), seeded; a
-        preset's own backend settings (e.g. the zoo's window) come before `kwargs`."""
+        preset's own backend settings (e.g. the zoo's window) come before `kwargs`, its tower shape
+        before `vision` (e.g. `{"num_hidden_layers": 1}`)."""
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
         spec = PRESETS[preset]
         tokenizer = build_tiny_tokenizer()
         size = spec.get("image_size", 384)
-        vision = SiglipVisionConfig(image_size=size, patch_size=14, vision_use_head=False, **spec["vision"])
+        tower = {**spec["vision"], **(vision or {})}
+        vision = SiglipVisionConfig(image_size=size, patch_size=14, vision_use_head=False, **tower)
         kwargs = {**spec.get("model", {}), **kwargs}
         llm_kw = dict(vocab_size=len(tokenizer) + 2, max_position_embeddings=32768, rope_theta=1e6, rms_norm_eps=1e-6)
         llm = Qwen2Config(**{**llm_kw, **spec["llm"]}, tie_word_embeddings=False)
@@ -256,6 +262,7 @@ class StreamVLN(nn.Module):
         kwargs.setdefault("num_history", cfg.get("num_history", 8))
         kwargs.setdefault("window", cfg.get("window", 32))
         kwargs.setdefault("keep_positions", cfg.get("keep_positions", False))
+        kwargs.setdefault("vision_window", cfg.get("vision_window"))
         with torch.device("meta"):
             model = cls(vision, llm, tokenizer, pruner=pruner, **kwargs)
         dt = dtype_of(dtype)

@@ -32,39 +32,58 @@ def to_pixels(frames: np.ndarray | list[np.ndarray]) -> Tensor:
     return (x / 255.0 - 0.5) / 0.5
 
 
+def window_mask(grid: int, radius: int, dtype: torch.dtype, device=None) -> Tensor:
+    """Additive attention mask `(1, 1, N, N)`, N = grid * grid (row-major patches): 0 where key patch
+    j is within `radius` rows and columns of query patch i (a (2 r + 1)^2 window), the dtype's
+    minimum elsewhere."""
+    rc = torch.stack(torch.meshgrid(torch.arange(grid), torch.arange(grid), indexing="ij"), -1).reshape(-1, 2)
+    near = (rc[:, None, :] - rc[None, :, :]).abs().amax(-1) <= radius  # (N, N)
+    mask = torch.zeros(near.shape, dtype=dtype, device=device)
+    return mask.masked_fill(~near.to(device), torch.finfo(dtype).min)[None, None]
+
+
 class SiglipTower(nn.Module):
     """`SiglipVisionModel` whose encoder output (before `post_layernorm`) is the frame feature;
     `skip_last=True` stops one layer earlier (`hidden_states[-2]` of a stock tower, as NaVILA).
+    `window` (patches; None: global attention, as SigLIP) restricts every encoder layer's attention
+    to the patches within that many rows and columns (`window_mask`): tokens that stay local.
 
     `encode(pixels, attention=True)` also returns the attention each patch receives in the last
     layer run (mean over heads and queries, VisPruner's SigLIP signal), computed eagerly for that
     layer only.
     """
 
-    def __init__(self, config: SiglipVisionConfig, skip_last: bool = False):
+    def __init__(self, config: SiglipVisionConfig, skip_last: bool = False, window: int | None = None):
         super().__init__()
+        if window is not None and (isinstance(window, bool) or not isinstance(window, int) or window < 0):
+            raise ValueError(f"vision window must be None or an int >= 0 (patches), got {window!r}")
         self.config = config
         self.skip_last = skip_last
+        self.window = window
         self.vision_tower = SiglipVisionModel(config)
 
     def encode(self, pixels: Tensor, attention: bool = False) -> tuple[Tensor, Tensor | None]:
         """pixels `(V, 3, S, S)` -> features `(V, N, D)` and, if asked, attention scores `(V, N)`."""
         vm = self.vision_tower.vision_model
         h = vm.embeddings(pixels.to(vm.embeddings.patch_embedding.weight.dtype))
+        mask = None
+        if self.window is not None:
+            mask = window_mask(self.config.image_size // self.config.patch_size, self.window, h.dtype, h.device)
         layers = vm.encoder.layers[:-1] if self.skip_last else vm.encoder.layers
         for layer in layers[:-1]:
-            out = layer(h, None)
+            out = layer(h, mask)
             h = out[0] if isinstance(out, tuple) else out
-        scores = self._received_attention(layers[-1], h) if attention else None
-        out = layers[-1](h, None)
+        scores = self._received_attention(layers[-1], h, mask) if attention else None
+        out = layers[-1](h, mask)
         return (out[0] if isinstance(out, tuple) else out), scores
 
     @staticmethod
-    def _received_attention(layer: nn.Module, h: Tensor) -> Tensor:
+    def _received_attention(layer: nn.Module, h: Tensor, mask: Tensor | None = None) -> Tensor:
         attn = layer.self_attn
         x = layer.layer_norm1(h)
         v, n, _ = x.shape
         q = attn.q_proj(x).view(v, n, attn.num_heads, attn.head_dim).transpose(1, 2)
         k = attn.k_proj(x).view(v, n, attn.num_heads, attn.head_dim).transpose(1, 2)
-        probs = torch.softmax((q @ k.transpose(-1, -2)).float() * attn.scale, dim=-1)  # (V, H, N, N)
+        logits = (q @ k.transpose(-1, -2)).float() * attn.scale  # (V, H, N, N)
+        probs = torch.softmax(logits if mask is None else logits + mask.float(), dim=-1)
         return probs.mean(dim=-2).mean(dim=-2)

@@ -93,3 +93,14 @@ def test_missing_key_is_named(ckpt, tmp_path):
 def test_missing_files_say_what_was_expected(tmp_path):
     with pytest.raises(FileNotFoundError, match="config.json"):
         StreamVLN.from_pretrained(str(tmp_path))
+
+
+def test_vision_window_is_saved_and_absent_means_global_attention(ckpt, tmp_path):
+    assert StreamVLN.from_pretrained(str(ckpt[0]), dtype="float32").vision.window is None
+    model = StreamVLN.from_preset("zoo_miniworld", seed=0, vision={"num_hidden_layers": 1}, vision_window=1)
+    save_streamvln(model, tmp_path, tower="stprune/siglip-zoo_miniworld")
+    loaded = StreamVLN.from_pretrained(str(tmp_path), dtype="float32")
+    assert loaded.vision.window == 1 and len(loaded.vision.vision_tower.vision_model.encoder.layers) == 1
+    pixels = torch.rand(2, 3, 112, 112) * 2 - 1
+    with torch.no_grad():
+        assert torch.equal(model.vision.encode(pixels)[0], loaded.vision.encode(pixels)[0])

@@ -232,3 +232,51 @@ def test_zoo_preset_calls_every_4_steps_with_4_memory_frames_of_64_tokens():
         if m.last_call.get("step") == t:
             calls.append((t, m.last_call["history"], len(m.last_call["kept_current"])))
     assert (8, [0, 2, 4, 6], 6) in calls  # a window start: 4 memory frames, 6 of 64 tokens kept at ratio 0.9
+
+
+def test_window_mask_matches_a_loop_reference():
+    from models.vision import window_mask
+
+    grid, radius = 4, 1
+    mask = window_mask(grid, radius, torch.float64)[0, 0]
+    for i in range(grid * grid):
+        for j in range(grid * grid):
+            near = abs(i // grid - j // grid) <= radius and abs(i % grid - j % grid) <= radius
+            assert mask[i, j].item() == (0.0 if near else torch.finfo(torch.float64).min)
+
+
+def _tower(window, layers=2):
+    cfg = SiglipVisionConfig(
+        image_size=56,
+        patch_size=14,
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=layers,
+        num_attention_heads=2,
+        vision_use_head=False,
+    )
+    torch.manual_seed(0)
+    return SiglipTower(cfg, window=window).eval()
+
+
+def test_a_windowed_tower_keeps_tokens_local_and_a_wide_window_is_global_attention():
+    pixels = torch.rand(1, 3, 56, 56) * 2 - 1
+    poked = pixels.clone()
+    poked[:, :, :14, :14] = -pixels[:, :, :14, :14]  # patch (0, 0) of the 4 x 4 grid
+    with torch.no_grad():
+        glob, wide = _tower(None).encode(pixels)[0], _tower(3).encode(pixels)[0]
+        assert torch.allclose(glob, wide, atol=1e-5)
+        moved = (_tower(1).encode(poked)[0] - _tower(1).encode(pixels)[0]).abs().amax(-1)[0].view(4, 4)
+        far = (_tower(None).encode(poked)[0] - glob).abs().amax(-1)[0].view(4, 4)
+    # two layers of radius-1 windows: patch (0, 0) reaches two rows and columns, never row or column 3
+    assert (moved[:3, :3] > 0).all() and (moved[3, :] == 0).all() and (moved[:, 3] == 0).all()
+    assert (far > 0).all()
+    with pytest.raises(ValueError, match="vision window must be None or an int >= 0"):
+        _tower(-1)
+
+
+def test_received_attention_under_a_zero_window_is_uniform():
+    """Each patch attends only to itself, so every patch receives 1 / N of the attention."""
+    with torch.no_grad():
+        _, scores = _tower(0).encode(torch.rand(2, 3, 56, 56), attention=True)
+    assert torch.allclose(scores, torch.full((2, 16), 1 / 16), atol=1e-6)

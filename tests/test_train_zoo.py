@@ -205,6 +205,7 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
             "max_steps": 6,
             "batch_size": 4,
             "threads": 1,
+            "workers": 1,
             "tracker": "none",
             "prune_fraction": 0.5,  # the pruned-view path too
         }

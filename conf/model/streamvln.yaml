@@ -6,6 +6,7 @@ dtype: float32        # float32 | bfloat16 | float16 (checkpoints)
 device: cpu
 spatial_pool: null    # bilinear | none | null: the checkpoint's (mm_spatial_pool_mode) or the preset's own
 prune_at: pre_projector
+vision_window: null   # int: tower attention within that many patch rows/columns | null: the checkpoint's (global)
 keep_positions: null  # true: pruned tokens keep their unpruned positions | null: the checkpoint's or preset's own
 kv_cache: true
 max_new_tokens: 16
