@@ -1,7 +1,9 @@
 # python tools/train_zoo.py  (the model-zoo agent; see tools/train_zoo.py)
 preset: zoo_miniworld
-vision: {}                 # tower shape over the preset's, e.g. {num_hidden_layers: 1}
-model: {}                  # backend settings over the preset's, e.g. {vision_window: 1} (local attention)
+vision:                    # tower shape over the preset's (null: the preset's; +vision.<key>=... adds others)
+  num_hidden_layers: null
+model:                     # backend settings over the preset's (null: the preset's)
+  vision_window: null      # int: tower attention within that many patch rows / columns (local tokens)
 init: null                 # a checkpoint folder to fine-tune (with the preset's backend settings); null: random init
 seed: 0
 out: zoo/streamvln_zoo_miniworld

@@ -302,14 +302,17 @@ def train(cfg: DictConfig, out: Path) -> dict:
     start = time.time()
     deadline = start + 60 * float(cfg.max_minutes)
     device = str(cfg.get("device", "cpu"))
-    backend = OmegaConf.to_container(cfg.get("model") or OmegaConf.create({}))  # over the preset's settings
+
+    def overrides(key: str) -> dict:  # the non-null entries of a config dict (over the preset's)
+        return {k: v for k, v in OmegaConf.to_container(cfg.get(key) or OmegaConf.create({})).items() if v is not None}
+
+    backend = overrides("model")
     if cfg.get("init"):  # fine-tune a checkpoint, with the preset's backend settings
         model = StreamVLN.from_pretrained(
             str(cfg.init), dtype="float32", **{**PRESETS[cfg.preset].get("model", {}), **backend}
         )
     else:
-        vision = OmegaConf.to_container(cfg.get("vision") or OmegaConf.create({}))
-        model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed, vision=vision, **backend)
+        model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed, vision=overrides("vision"), **backend)
     model.to(device)
     size = model.vision.config.image_size
     env = MiniWorldVLN(image_size=size, success_distance=float(cfg.success_distance), max_steps=int(cfg.max_steps))
