@@ -179,7 +179,7 @@ def _evaluate(cfg: DictConfig, out: Path, rank: int, world: int) -> dict:
     log = RunLog(out) if world == 1 else RunLog(out, name=f"episodes.rank{rank}.jsonl")
     done = log.done_ids() | (RunLog(out).done_ids() if world > 1 else set())
     info = {"pruner": cfg.pruner.name, "ratio": cfg.ratio, "model": cfg.model.name, "dataset": cfg.dataset.name}
-    info.update(run_info(device), world_size=world)
+    info.update(run_info(device), world_size=world, image_size=env_cfg.get("image_size"))  # as rendered
     logger = make_logger(cfg, out, info) if rank == 0 else None
     try:
         from tqdm import tqdm

@@ -115,6 +115,7 @@ def test_summary_records_versions_commit_and_device(tmp_path):
     summary = evaluate(config("limit=1", "model.max_new_tokens=2"), tmp_path)
     assert set(summary["versions"]) == {"torch", "transformers", "numpy", "python"}
     assert summary["device"].startswith("cpu") and summary["world_size"] == 1
+    assert summary["image_size"] == 384  # env.image_size null: the tiny preset's input size
     assert len(summary["git_commit"].split("-")[0]) in (40, 7) or summary["git_commit"] == "unknown"
     rec = json.loads((tmp_path / "episodes.jsonl").read_text())
     assert rec["kept_current_tokens"] == [72] * rec["steps_taken"]
