@@ -188,7 +188,6 @@ class StreamVLN(nn.Module):
             raise ValueError(f"prune_at must be 'pre_projector' or 'post_projector', got {prune_at!r}")
         self.prune_at = prune_at
         self.vision = SiglipTower(vision_config, window=vision_window)
-        self.vision_window = vision_window
         self.mm_projector = nn.Sequential(
             nn.Linear(vision_config.hidden_size, llm_config.hidden_size),
             nn.GELU(),

@@ -7,6 +7,8 @@ built with the already-truncated depth, so its encoder output is that feature.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 from PIL import Image
@@ -32,14 +34,17 @@ def to_pixels(frames: np.ndarray | list[np.ndarray]) -> Tensor:
     return (x / 255.0 - 0.5) / 0.5
 
 
+@functools.lru_cache(maxsize=8)
 def window_mask(grid: int, radius: int, dtype: torch.dtype, device=None) -> Tensor:
     """Additive attention mask `(1, 1, N, N)`, N = grid * grid (row-major patches): 0 where key patch
     j is within `radius` rows and columns of query patch i (a (2 r + 1)^2 window), the dtype's
-    minimum elsewhere."""
-    rc = torch.stack(torch.meshgrid(torch.arange(grid), torch.arange(grid), indexing="ij"), -1).reshape(-1, 2)
-    near = (rc[:, None, :] - rc[None, :, :]).abs().amax(-1) <= radius  # (N, N)
-    mask = torch.zeros(near.shape, dtype=dtype, device=device)
-    return mask.masked_fill(~near.to(device), torch.finfo(dtype).min)[None, None]
+    minimum elsewhere. Cached (the same for every frame; built as a normal tensor even under
+    `torch.inference_mode`, so later autograd can use it); callers must not modify it."""
+    with torch.inference_mode(False):
+        rc = torch.stack(torch.meshgrid(torch.arange(grid), torch.arange(grid), indexing="ij"), -1).reshape(-1, 2)
+        near = (rc[:, None, :] - rc[None, :, :]).abs().amax(-1) <= radius  # (N, N)
+        mask = torch.zeros(near.shape, dtype=dtype, device=device)
+        return mask.masked_fill(~near.to(device), torch.finfo(dtype).min)[None, None]
 
 
 class SiglipTower(nn.Module):

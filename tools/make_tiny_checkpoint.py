@@ -56,7 +56,7 @@ def save_streamvln(model: StreamVLN, folder: str | Path, tower: str, max_shard_b
         "num_future_steps": 4,
         "window": model.window_size,
         "keep_positions": model.keep_positions,
-        "vision_window": model.vision_window,
+        "vision_window": model.vision.window,
         "tokenizer_model_max_length": 32768,
         "tokenizer_padding_side": "right",
         "use_mm_proj": True,

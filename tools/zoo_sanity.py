@@ -124,13 +124,13 @@ def _records(
     max_steps: int,
     seed: int,
     modes: tuple[str, ...],
-    part: tuple[int, int] = (0, 1),
+    part: slice = slice(None),
 ) -> dict[str, list[dict]]:
-    """Per-mode episode records of the held-out episodes `part[0]::part[1]`."""
+    """Per-mode episode records of the held-out episodes `[part]`."""
     model = StreamVLN.from_pretrained(checkpoint, dtype="float32")
     size = model.vision.config.image_size
     env = MiniWorldVLN(image_size=size, success_distance=success_distance, max_steps=max_steps)
-    eps = load_miniworld("val_unseen", episodes, style)[part[0] :: part[1]]
+    eps = load_miniworld("val_unseen", episodes, style)[part]
     changes: list[np.ndarray] = []
     oracle = OraclePruner(changes, ratio=ratio, seed=seed)
     record = model.visual_tokens
@@ -186,9 +186,9 @@ def sanity(
         import multiprocessing
 
         with multiprocessing.get_context("spawn").Pool(n) as pool:
-            parts = pool.map(_shard, [(*args, (i, n)) for i in range(n)])
-    total = sum(len(p[modes[0]]) for p in parts)  # part i holds episodes i, i + n, ...: back in episode order
-    return {m: aggregate([parts[i % n][m][i // n] for i in range(total)]) for m in modes}
+            bounds = [episodes * i // n for i in range(n + 1)]  # contiguous shards, in episode order
+            parts = pool.map(_shard, [(*args, slice(a, b)) for a, b in zip(bounds, bounds[1:])])
+    return {m: aggregate([r for p in parts for r in p[m]]) for m in modes}
 
 
 def main() -> None:
