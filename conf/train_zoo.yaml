@@ -21,6 +21,8 @@ beta: 0.3                  # expert's share of executed actions in DAgger rollou
 prune_fraction: 0.0        # share of training calls that see only some patches per frame (at their unpruned
 prune_ratios: [0.7, 0.8, 0.9]  # positions): the goal object's patches, then random ones, at one of these ratios
                            # (0.5 was tried: BENCHMARKS.md, model-zoo section; 0 reproduces the shipped agent)
+rollout_views: 0.0         # share of DAgger rollouts in which the agent acts on such views in every call (so the
+                           # teacher labels the states an agent seeing few tokens reaches)
 batch_size: 32
 lr: 2.0e-3
 weight_decay: 0.01

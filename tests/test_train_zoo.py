@@ -244,6 +244,26 @@ def test_rollouts_and_checks_in_worker_processes_equal_those_in_process():
     assert evaluate(model, Workers(1, env, cfg, 1), episodes) == evaluate(model, Workers(2, env, cfg, 1), episodes)
 
 
+def test_a_rollout_on_views_acts_on_the_goal_patches_and_restores_the_pruner():
+    from eval.envs.miniworld import load_miniworld
+    from tools.train_zoo import rollout
+
+    env, _ = _goal_env()
+    env.max_steps = 1  # one call, on a first frame that shows the goal (3 patches of 64)
+    episode = load_miniworld("train", 3, "goal")[2]
+    keys = {"max_steps": 1, "chunk": 4, "teacher_stop": 0.5, "prune_fraction": 0.0, "prune_ratios": [0.9]}
+    model = StreamVLN.from_preset("zoo_miniworld", seed=0)
+    unpruned = model.pruner
+    plain = rollout(env, episode, model, 0.5, np.random.default_rng(0), OmegaConf.create(keys), True)
+    assert plain.view is None and plain.goal_change is None
+    cfg = OmegaConf.create({**keys, "rollout_views": 1.0})
+    ro = rollout(env, episode, model, 0.5, np.random.default_rng(0), cfg, True)
+    assert ro.view == 0.9 and model.pruner is unpruned and "visual_tokens" not in vars(model)
+    goal = set(np.flatnonzero(ro.goal_change[0]).tolist())
+    assert model.last_call["step"] == 0 and len(goal) == 3
+    assert len(model.last_call["kept_current"]) == 6 and goal <= set(model.last_call["kept_current"])
+
+
 def test_the_sanity_check_gives_the_same_means_in_worker_processes(tmp_path):
     from tools.make_tiny_checkpoint import save_streamvln
     from tools.zoo_sanity import sanity

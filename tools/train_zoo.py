@@ -20,6 +20,7 @@ to `out`, curves to wandb (offline).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
@@ -43,7 +44,7 @@ from eval.run import run_episode  # noqa: E402
 from models.streamvln import ACTIONS, PRESETS, StreamVLN, history_indices  # noqa: E402
 from models.vision import to_pixels  # noqa: E402
 from pruners.budget import keep_count  # noqa: E402
-from tools.zoo_sanity import GoalRemoved, goal_first, patch_change  # noqa: E402
+from tools.zoo_sanity import GoalRemoved, OraclePruner, frame_indices, goal_first, patch_change  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SYMBOLS = {v: k for k, v in ACTIONS.items()}
@@ -57,6 +58,7 @@ class Rollout:
     frames: np.ndarray
     calls: list[tuple[int, list[int]]] = field(default_factory=list)  # (step, expert chunk)
     goal_change: np.ndarray | None = None  # (T + 1, N) per-patch pixel change without the goal object
+    view: float | None = None  # the ratio of the views the agent acted on (`rollout_views`); None: whole frames
 
 
 def goal_landmark(env: MiniWorldVLN) -> Landmark:
@@ -112,27 +114,43 @@ def rollout(env, episode, model: StreamVLN | None, beta: float, rng, cfg, search
     """Run one episode, executing the teacher's action with probability `beta` (always without a
     model) and the model's otherwise; label every visited step with the teacher's next `cfg.chunk`
     actions (each a possible call state: the agent calls the model every `window` steps). With
-    `cfg.prune_fraction` > 0 each frame's goal patches on the `grid x grid` patches are recorded too."""
+    `cfg.prune_fraction` > 0 each frame's goal patches on the `grid x grid` patches are recorded too.
+    With probability `cfg.rollout_views` (with a model) the agent acts on views at a ratio drawn from
+    `cfg.prune_ratios` in every call (`OraclePruner`: the goal's patches, then random others), so the
+    teacher also labels the states that an agent seeing few tokens gets into."""
     obs = env.reset(episode)
     teacher = Teacher(env, search, float(cfg.teacher_stop))
     frames, calls = [obs], []
-    without = GoalRemoved(env) if float(cfg.get("prune_fraction", 0)) > 0 else None
+    share = float(cfg.get("rollout_views", 0))
+    view = (
+        float(rng.choice(list(cfg.prune_ratios))) if model is not None and share > 0 and rng.random() < share else None
+    )
+    without = GoalRemoved(env) if float(cfg.get("prune_fraction", 0)) > 0 or view is not None else None
     changes = [patch_change(obs, without(), grid)] if without else None
+    oracle = None if view is None else OraclePruner(changes, ratio=view, seed=int(rng.integers(2**31)))
     if model is not None:
+        unpruned = model.pruner
+        model.set_pruner(oracle or unpruned)
         model.reset(episode.instruction)
-    for t in range(int(cfg.max_steps)):
-        if env.done:
-            break
-        teacher.observe()
-        calls.append((t, teacher.chunk(int(cfg.chunk))))
-        agent_action = model.act(obs) if model is not None else None
-        expert = calls[-1][1][0]
-        action = expert if agent_action is None or rng.random() < beta else agent_action
-        obs = env.step(action)
-        frames.append(obs)
-        if without:
-            changes.append(patch_change(obs, without(), grid))
-    return Rollout(episode.instruction, np.stack(frames), calls, None if changes is None else np.stack(changes))
+    try:
+        with frame_indices(model, oracle) if oracle else contextlib.nullcontext():
+            for t in range(int(cfg.max_steps)):
+                if env.done:
+                    break
+                teacher.observe()
+                calls.append((t, teacher.chunk(int(cfg.chunk))))
+                agent_action = model.act(obs) if model is not None else None
+                expert = calls[-1][1][0]
+                action = expert if agent_action is None or rng.random() < beta else agent_action
+                obs = env.step(action)
+                frames.append(obs)
+                if without:
+                    changes.append(patch_change(obs, without(), grid))
+    finally:
+        if model is not None:
+            model.set_pruner(unpruned)
+    goal_change = None if changes is None else np.stack(changes)
+    return Rollout(episode.instruction, np.stack(frames), calls, goal_change, view)
 
 
 def memory_frames(t: int, n: int, window: int) -> list[int]:

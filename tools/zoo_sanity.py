@@ -14,6 +14,7 @@ import argparse
 import json
 import math
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +71,22 @@ class OraclePruner(Pruner):
         if batch.history is not None:
             hist = torch.cat([self._top(f, batch.history[0, i], k) + i * n for i, f in enumerate(history)])[None]
         return Selection(current=cur, history=hist)
+
+
+@contextmanager
+def frame_indices(model: StreamVLN, oracle: OraclePruner):
+    """While open, every call of `model` first tells `oracle` its frames (`OraclePruner.frames`)."""
+    calls = model.visual_tokens
+
+    def visual_tokens(current, history):
+        oracle.frames = (current, history)
+        return calls(current, history)
+
+    model.visual_tokens = visual_tokens
+    try:
+        yield oracle
+    finally:
+        del model.visual_tokens  # the class's method again
 
 
 class GoalRemoved:
@@ -133,13 +150,6 @@ def _records(
     eps = load_miniworld("val_unseen", episodes, style)[part]
     changes: list[np.ndarray] = []
     oracle = OraclePruner(changes, ratio=ratio, seed=seed)
-    record = model.visual_tokens
-
-    def visual_tokens(current, history):
-        oracle.frames = (current, history)
-        return record(current, history)
-
-    model.visual_tokens = visual_tokens
     pruners = {
         "full": build_pruner("none"),
         "blind": build_pruner("none"),
@@ -147,7 +157,7 @@ def _records(
         "oracle": oracle,
     }
     out = {}
-    with torch.no_grad():
+    with torch.no_grad(), frame_indices(model, oracle):
         for mode in modes:
             model.set_pruner(pruners[mode])
             wrapped = Observed(env, mode, changes, model.grid)
