@@ -143,7 +143,7 @@ def test_pruned_views_keep_the_budget_and_the_goal():
 def test_a_pruned_training_view_scores_what_the_pruned_agent_computes():
     """The first target position's logits of a pruned view are the agent's own logits on a call that
     keeps the same patches (at their unpruned positions: `keep_positions`)."""
-    from tools.zoo_sanity import OraclePruner
+    from tools.zoo_sanity import OraclePruner, frame_indices
 
     rng = np.random.default_rng(3)
     frames = rng.integers(0, 256, (5, 112, 112, 3), dtype=np.uint8)
@@ -153,17 +153,11 @@ def test_a_pruned_training_view_scores_what_the_pruned_agent_computes():
     m = StreamVLN.from_preset("zoo_miniworld", seed=4)
     view = pruned_view(ro, 4, m.window_size, 64, m.num_history, cfg, rng)
     oracle = OraclePruner(list(change), ratio=0.9)
-    calls = m.visual_tokens
-
-    def visual_tokens(current, history):
-        oracle.frames = (current, history)
-        return calls(current, history)
-
-    m.visual_tokens = visual_tokens
     m.set_pruner(oracle)
     m.reset(ro.instruction)
-    for f in frames:
-        m.act(f)
+    with frame_indices(m, oracle):
+        for f in frames:
+            m.act(f)
     assert m.last_call["step"] == 4 and m.last_call["history"] == [0, 1, 2, 3]
     assert m.last_call["kept_current"] == view[-1].tolist()
     with torch.no_grad():
