@@ -269,4 +269,18 @@ def test_the_sanity_check_gives_the_same_means_in_worker_processes(tmp_path):
         sanity(*args, modes=("full", "best"))
     alone = sanity(*args, modes=("blind", "oracle"))
     assert list(alone) == ["blind", "oracle"] and alone["blind"]["episodes"] == 3
+    assert alone["blind"]["stderr"]["success"] >= 0 and "gap_vs_random" not in alone["oracle"]
     assert sanity(*args, modes=("blind", "oracle"), workers=2) == alone
+
+
+def test_the_paired_gap_is_the_mean_difference_with_its_own_error():
+    from tools.zoo_sanity import paired_gap
+
+    a = [{"success": v} for v in (1, 1, 0, 1)]
+    b = [{"success": v} for v in (0, 1, 0, 0)]
+    diff = np.array([100.0, 0.0, 0.0, 100.0])
+    assert paired_gap(a, b) == pytest.approx((50.0, diff.std(ddof=1) / 2))
+    assert paired_gap(a, a) == (0.0, 0.0)  # identical outcomes: no uncertainty about the gap
+    assert np.isnan(paired_gap(a[:1], b[:1])[1])
+    with pytest.raises(ValueError, match="equally many"):
+        paired_gap(a, b[:2])

@@ -24,7 +24,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
-from eval.metrics import aggregate  # noqa: E402
+from eval.metrics import aggregate, standard_errors  # noqa: E402
 from eval.run import run_episode  # noqa: E402
 from models.streamvln import StreamVLN  # noqa: E402
 from pruners import Pruner, Selection, TokenBatch, build_pruner  # noqa: E402
@@ -181,8 +181,10 @@ def sanity(
     modes: tuple[str, ...] = MODES,
     workers: int = 1,
 ) -> dict[str, dict]:
-    """Means (rates x100) per mode over the first `episodes` held-out episodes; with `workers` > 1 the
-    episodes are split over that many spawned processes (one torch thread each; same results)."""
+    """Means (rates x100) per mode over the first `episodes` held-out episodes, each with `stderr`
+    (`standard_errors`); with both `oracle` and `random`, the oracle's entry also has `gap_vs_random`
+    (SR points) and `gap_stderr` (over the paired per-episode differences, ddof 1). With `workers` > 1
+    the episodes are split over that many spawned processes (one torch thread each; same results)."""
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
         raise ValueError(f"modes must be a non-empty subset of {', '.join(MODES)}, got {list(modes)}")
@@ -198,7 +200,22 @@ def sanity(
         with multiprocessing.get_context("spawn").Pool(n) as pool:
             bounds = [episodes * i // n for i in range(n + 1)]  # contiguous shards, in episode order
             parts = pool.map(_shard, [(*args, slice(a, b)) for a, b in zip(bounds, bounds[1:])])
-    return {m: aggregate([r for p in parts for r in p[m]]) for m in modes}
+    records = {m: [r for p in parts for r in p[m]] for m in modes}
+    out = {m: {**aggregate(rs), "stderr": standard_errors(rs)} for m, rs in records.items()}
+    if {"oracle", "random"} <= set(modes):
+        gap, gap_se = paired_gap(records["oracle"], records["random"])
+        out["oracle"].update(gap_vs_random=gap, gap_stderr=gap_se)
+    return out
+
+
+def paired_gap(a: list[dict], b: list[dict], key: str = "success") -> tuple[float, float]:
+    """Mean of `a - b` over the same episodes (rates x100) and its standard error (ddof 1; nan for
+    one episode): the paired difference, tighter than two independent errors when modes agree."""
+    if len(a) != len(b) or not a:
+        raise ValueError(f"paired records must be equally many and not empty, got {len(a)} and {len(b)}")
+    diff = 100.0 * (np.array([float(r[key]) for r in a]) - np.array([float(r[key]) for r in b]))
+    se = float(np.std(diff, ddof=1) / math.sqrt(len(diff))) if len(diff) > 1 else float("nan")
+    return float(diff.mean()), se
 
 
 def main() -> None:
@@ -231,15 +248,15 @@ def main() -> None:
     )
     print("| mode | SR (± s.e.) | SPL | OS | NE (m) | nDTW | steps |\n|---|---|---|---|---|---|---|")
     for mode, m in res.items():
-        sr, n = m["success"], m["episodes"]
-        se = 100 * math.sqrt(sr / 100 * (1 - sr / 100) / n)
+        se = m["stderr"].get("success", float("nan"))
         print(
-            f"| {mode} | {sr:.1f} ± {se:.1f} | {m['spl']:.1f} | {m['oracle_success']:.1f} | "
+            f"| {mode} | {m['success']:.1f} ± {se:.1f} | {m['spl']:.1f} | {m['oracle_success']:.1f} | "
             f"{m['navigation_error']:.2f} | {m['ndtw']:.1f} | {m['steps_taken']:.1f} |"
         )
-    if {"oracle", "random"} <= set(res):
-        gap = res["oracle"]["success"] - res["random"]["success"]
-        print(f"oracle - random: {gap:+.1f} SR points ({'passes' if gap >= 10 else 'fails'} the >= 10 check)")
+    if "gap_vs_random" in res.get("oracle", {}):
+        gap, se = res["oracle"]["gap_vs_random"], res["oracle"]["gap_stderr"]
+        verdict = "passes" if gap >= 10 else "fails"
+        print(f"oracle - random: {gap:+.1f} ± {se:.1f} SR points (paired s.e.; {verdict} the >= 10 check)")
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=2))
 
