@@ -284,3 +284,20 @@ def test_the_paired_gap_is_the_mean_difference_with_its_own_error():
     assert np.isnan(paired_gap(a[:1], b[:1])[1])
     with pytest.raises(ValueError, match="equally many"):
         paired_gap(a, b[:2])
+
+
+def test_goal_removed_takes_out_the_goal_landmark_even_when_another_object_is_nearer_the_goal_point():
+    from eval.envs.miniworld import load_miniworld
+    from tools.zoo_sanity import GoalRemoved, goal_landmark
+
+    env, _ = _goal_env()
+    env.reset(load_miniworld("val_unseen", 91, "goal")[90])  # another object stands nearer its goal point
+    world, goal, lm = env.world, env.goal, goal_landmark(env)
+    objects = [e for e in world.entities if e is not world.agent and getattr(e, "radius", 0) > 0]
+    nearest = min(objects, key=lambda e: float(np.hypot(e.pos[0] - goal[0], e.pos[2] - goal[2])))
+    assert np.hypot(nearest.pos[0] - lm.x, nearest.pos[2] - lm.z) > 1.0
+    rendered, before = [], list(world.entities)
+    world.render_obs = lambda: rendered.append(list(world.entities)) or np.zeros((1, 1, 3), np.uint8)
+    GoalRemoved(env)()
+    (gone,) = [e for e in before if e not in rendered[0]]
+    assert np.hypot(gone.pos[0] - lm.x, gone.pos[2] - lm.z) < 1e-6 and world.entities == before

@@ -38,13 +38,20 @@ from omegaconf import DictConfig, OmegaConf
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from eval.envs.miniworld import Landmark, MiniWorldVLN, _goal_point, _heading, load_miniworld  # noqa: E402
+from eval.envs.miniworld import MiniWorldVLN, _heading, load_miniworld  # noqa: E402
 from eval.metrics import aggregate  # noqa: E402
 from eval.run import run_episode  # noqa: E402
 from models.streamvln import ACTIONS, PRESETS, StreamVLN, history_indices  # noqa: E402
 from models.vision import to_pixels  # noqa: E402
 from pruners.budget import keep_count  # noqa: E402
-from tools.zoo_sanity import GoalRemoved, OraclePruner, frame_indices, goal_first, patch_change  # noqa: E402
+from tools.zoo_sanity import (  # noqa: E402
+    GoalRemoved,
+    OraclePruner,
+    frame_indices,
+    goal_first,
+    goal_landmark,
+    patch_change,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SYMBOLS = {v: k for k, v in ACTIONS.items()}
@@ -59,12 +66,6 @@ class Rollout:
     calls: list[tuple[int, list[int]]] = field(default_factory=list)  # (step, expert chunk)
     goal_change: np.ndarray | None = None  # (T + 1, N) per-patch pixel change without the goal object
     view: float | None = None  # the ratio of the views the agent acted on (`rollout_views`); None: whole frames
-
-
-def goal_landmark(env: MiniWorldVLN) -> Landmark:
-    """The landmark whose goal point (`_goal_point`, as the episode generator placed it) is the goal."""
-    points = [_goal_point(env.expert_grid, env.house, lm) for lm in env.house.landmarks]
-    return env.house.landmarks[int(np.argmin([np.linalg.norm(p - env.goal) for p in points]))]
 
 
 class Teacher:

@@ -23,7 +23,7 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
+from eval.envs.miniworld import Landmark, MiniWorldVLN, _goal_point, load_miniworld  # noqa: E402
 from eval.metrics import aggregate, standard_errors  # noqa: E402
 from eval.run import run_episode  # noqa: E402
 from models.streamvln import StreamVLN  # noqa: E402
@@ -89,21 +89,29 @@ def frame_indices(model: StreamVLN, oracle: OraclePruner):
         del model.visual_tokens  # the class's method again
 
 
+def goal_landmark(env: MiniWorldVLN) -> Landmark:
+    """The landmark whose goal point (`_goal_point`, as the episode generator placed it) is the goal."""
+    points = [_goal_point(env.expert_grid, env.house, lm) for lm in env.house.landmarks]
+    return env.house.landmarks[int(np.argmin([np.linalg.norm(p - env.goal) for p in points]))]
+
+
 class GoalRemoved:
-    """Renders the env's current view without the entity nearest to the episode's goal."""
+    """Renders the env's current view without the goal object (the entity at `goal_landmark`; the
+    entity nearest the goal point can be another one when two objects stand close)."""
 
     def __init__(self, env: MiniWorldVLN):
         self.env = env
 
     def __call__(self) -> np.ndarray:
-        world, goal = self.env.world, self.env.goal
+        world, lm = self.env.world, goal_landmark(self.env)
         ents = [e for e in world.entities if e is not world.agent and hasattr(e, "radius") and e.radius > 0]
-        target = min(ents, key=lambda e: float(np.hypot(e.pos[0] - goal[0], e.pos[2] - goal[2])))
-        world.entities.remove(target)
+        target = min(ents, key=lambda e: float(np.hypot(e.pos[0] - lm.x, e.pos[2] - lm.z)))
+        index = world.entities.index(target)
+        del world.entities[index]
         try:
             return world.render_obs()
         finally:
-            world.entities.append(target)
+            world.entities.insert(index, target)  # where it was: the scene is as before
 
 
 class Observed:
