@@ -298,6 +298,9 @@ def test_goal_removed_takes_out_the_goal_landmark_even_when_another_object_is_ne
     assert np.hypot(nearest.pos[0] - lm.x, nearest.pos[2] - lm.z) > 1.0
     rendered, before = [], list(world.entities)
     world.render_obs = lambda: rendered.append(list(world.entities)) or np.zeros((1, 1, 3), np.uint8)
-    GoalRemoved(env)()
+    remover = GoalRemoved(env)
+    remover()
     (gone,) = [e for e in before if e not in rendered[0]]
     assert np.hypot(gone.pos[0] - lm.x, gone.pos[2] - lm.z) < 1e-6 and world.entities == before
+    env.reset(load_miniworld("val_unseen", 1, "goal")[0])  # the next episode: its own goal object
+    assert remover.landmark() is not lm and remover.landmark() == goal_landmark(env)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -100,10 +99,17 @@ class GoalRemoved:
     entity nearest the goal point can be another one when two objects stand close)."""
 
     def __init__(self, env: MiniWorldVLN):
-        self.env = env
+        self.env, self._episode, self._landmark = env, (None, None), None
+
+    def landmark(self) -> Landmark:
+        """`goal_landmark`, computed once per episode (house and goal point)."""
+        house, goal = self._episode
+        if house is not self.env.house or not np.array_equal(goal, self.env.goal):
+            self._episode, self._landmark = (self.env.house, np.array(self.env.goal)), goal_landmark(self.env)
+        return self._landmark
 
     def __call__(self) -> np.ndarray:
-        world, lm = self.env.world, goal_landmark(self.env)
+        world, lm = self.env.world, self.landmark()
         ents = [e for e in world.entities if e is not world.agent and hasattr(e, "radius") and e.radius > 0]
         target = min(ents, key=lambda e: float(np.hypot(e.pos[0] - lm.x, e.pos[2] - lm.z)))
         index = world.entities.index(target)
@@ -217,13 +223,13 @@ def sanity(
 
 
 def paired_gap(a: list[dict], b: list[dict], key: str = "success") -> tuple[float, float]:
-    """Mean of `a - b` over the same episodes (rates x100) and its standard error (ddof 1; nan for
-    one episode): the paired difference, tighter than two independent errors when modes agree."""
+    """Mean of `a - b` over the same episodes and its standard error (`aggregate`, `standard_errors`:
+    rates x100, ddof 1; nan for one episode): the paired difference, tighter than two independent
+    errors when modes agree."""
     if len(a) != len(b) or not a:
         raise ValueError(f"paired records must be equally many and not empty, got {len(a)} and {len(b)}")
-    diff = 100.0 * (np.array([float(r[key]) for r in a]) - np.array([float(r[key]) for r in b]))
-    se = float(np.std(diff, ddof=1) / math.sqrt(len(diff))) if len(diff) > 1 else float("nan")
-    return float(diff.mean()), se
+    diff = [{key: float(x[key]) - float(y[key])} for x, y in zip(a, b)]
+    return aggregate(diff)[key], standard_errors(diff).get(key, float("nan"))
 
 
 def main() -> None:
