@@ -273,6 +273,35 @@ def test_the_sanity_check_gives_the_same_means_in_worker_processes(tmp_path):
     assert sanity(*args, modes=("blind", "oracle"), workers=2) == alone
 
 
+def test_the_action_table_buckets_steps_by_goal_patches_and_counts_teacher_by_agent():
+    from tools.zoo_sanity import action_table
+
+    steps = [(0, 2, 2), (0, 1, 2), (2, 1, 1), (4, 3, 1), (4, 3, 3), (4, 0, 0), (9, 1, 1)]
+    table = action_table(steps)
+    assert list(table) == ["0", "1-2", "3-5", "6+"]
+    assert [t["steps"] for t in table.values()] == [2, 1, 3, 1]
+    assert table["0"]["confusion"][2][2] == 1 and table["0"]["confusion"][1][2] == 1
+    assert table["0"]["agreement"] == 0.5 and table["3-5"]["agreement"] == pytest.approx(2 / 3)
+    assert table["3-5"]["confusion"][3] == [0, 1, 0, 1] and table["6+"]["confusion"][1][1] == 1
+    assert np.isnan(action_table([])["0"]["agreement"])
+
+
+def test_the_sanity_check_logs_one_teacher_label_per_executed_step(tmp_path):
+    from tools.make_tiny_checkpoint import save_streamvln
+    from tools.zoo_sanity import sanity
+
+    _goal_env()
+    save_streamvln(StreamVLN.from_preset("zoo_miniworld", seed=0), tmp_path, tower="stprune/siglip-zoo_miniworld")
+    res = sanity(str(tmp_path), "goal", 2, 0.9, 1.0, 4, modes=("full", "oracle"), actions=True)
+    for mode in ("full", "oracle"):
+        table = res[mode]["actions"]
+        total = sum(t["steps"] for t in table.values())
+        assert total == round(res[mode]["steps_taken"] * 2) > 0
+        teacher = np.sum([t["confusion"] for t in table.values()], axis=0).sum(1)  # (4,) teacher's actions
+        assert teacher[2] > 0  # the search teacher turns left before it has seen the goal
+    assert "actions" not in sanity(str(tmp_path), "goal", 2, 0.9, 1.0, 4, modes=("full",))["full"]
+
+
 def test_the_paired_gap_is_the_mean_difference_with_its_own_error():
     from tools.zoo_sanity import paired_gap
 

@@ -4,6 +4,7 @@ change most when the goal object is removed from the scene, rendered both ways, 
 covers fewer patches than the budget, the random pruner's own choice: random plus the goal).
 
     python tools/zoo_sanity.py zoo/streamvln_zoo_miniworld --style goal --episodes 100
+    python tools/zoo_sanity.py zoo/streamvln_zoo_miniworld --modes full,oracle --episodes 30 --actions
 
 The oracle must beat random by >= 10 SR points before the agent is used to compare pruners.
 """
@@ -121,26 +122,60 @@ class GoalRemoved:
 
 
 class Observed:
-    """Env wrapper for one mode: blanks frames (`blind`) or records each frame's oracle patch changes."""
+    """Env wrapper for one mode: blanks frames (`blind`) or records each frame's oracle patch changes;
+    with `steps` (a list) it also appends, per executed step, (patches the goal covers in the frame
+    of that step, the search teacher's action there, the agent's action; the agent may have decoded
+    the action with its chunk at an earlier frame)."""
 
-    def __init__(self, env: MiniWorldVLN, mode: str, changes: list, grid: int):
-        self.env, self.mode, self.changes, self.grid = env, mode, changes, grid
-        self.without = GoalRemoved(env)
+    def __init__(self, env: MiniWorldVLN, mode: str, changes: list, grid: int, steps: list | None = None):
+        self.env, self.mode, self.changes, self.grid, self.steps = env, mode, changes, grid, steps
+        self.without, self.teacher, self.goal = GoalRemoved(env), None, 0
 
     def _see(self, obs: np.ndarray) -> np.ndarray:
-        if self.mode == "oracle":
-            self.changes.append(patch_change(obs, self.without(), self.grid))
+        if self.mode == "oracle" or self.steps is not None:
+            change = patch_change(obs, self.without(), self.grid)
+            self.goal = int((change > 0).sum())
+            if self.mode == "oracle":
+                self.changes.append(change)
         return np.zeros_like(obs) if self.mode == "blind" else obs
 
     def reset(self, episode):
         self.changes.clear()
-        return self._see(self.env.reset(episode))
+        obs = self._see(self.env.reset(episode))
+        if self.steps is not None:
+            from tools.train_zoo import Teacher  # train_zoo imports this module
+
+            self.teacher = Teacher(self.env, search=True, stop=TEACHER_STOP)
+        return obs
 
     def step(self, action):
+        if self.steps is not None:
+            self.teacher.observe()
+            self.steps.append((self.goal, self.teacher.action(), int(action)))
         return self._see(self.env.step(action))
 
     def __getattr__(self, name):
         return getattr(self.env, name)
+
+
+TEACHER_STOP = 0.5  # m, `conf/train_zoo.yaml` teacher_stop
+BUCKETS = {"0": (0, 0), "1-2": (1, 2), "3-5": (3, 5), "6+": (6, None)}  # patches the goal covers
+
+
+def action_table(steps: list[tuple[int, int, int]]) -> dict[str, dict]:
+    """Per bucket of `BUCKETS` (patches the goal covers in the current frame): `steps`, `agreement`
+    (share of steps where the agent did the teacher's action; nan without steps) and `confusion`,
+    4 x 4 counts, teacher's action (row) x agent's (column), 0 STOP, 1 FORWARD, 2 LEFT, 3 RIGHT."""
+    out = {}
+    for name, (lo, hi) in BUCKETS.items():
+        conf = np.zeros((4, 4), dtype=np.int64)
+        for goal, want, got in steps:
+            if goal >= lo and (hi is None or goal <= hi):
+                conf[want, got] += 1
+        total = int(conf.sum())
+        agree = float(np.trace(conf) / total) if total else float("nan")
+        out[name] = {"steps": total, "agreement": agree, "confusion": conf.tolist()}
+    return out
 
 
 MODES = ("full", "blind", "random", "oracle")
@@ -155,9 +190,11 @@ def _records(
     max_steps: int,
     seed: int,
     modes: tuple[str, ...],
+    actions: bool = False,
     part: slice = slice(None),
-) -> dict[str, list[dict]]:
-    """Per-mode episode records of the held-out episodes `[part]`."""
+) -> tuple[dict[str, list[dict]], dict[str, list[tuple[int, int, int]]]]:
+    """Per-mode episode records of the held-out episodes `[part]` and, with `actions`, per-mode step
+    logs (`Observed.steps`; else empty)."""
     model = StreamVLN.from_pretrained(checkpoint, dtype="float32")
     size = model.vision.config.image_size
     env = MiniWorldVLN(image_size=size, success_distance=success_distance, max_steps=max_steps)
@@ -170,16 +207,19 @@ def _records(
         "random": build_pruner("random", ratio=ratio, seed=seed),
         "oracle": oracle,
     }
-    out = {}
+    out, steps = {}, {}
     with torch.no_grad(), frame_indices(model, oracle):
         for mode in modes:
             model.set_pruner(pruners[mode])
-            wrapped = Observed(env, mode, changes, model.grid)
+            log = [] if actions else None
+            wrapped = Observed(env, mode, changes, model.grid, log)
             out[mode] = [run_episode(model, wrapped, e) for e in eps]
-    return out
+            if actions:
+                steps[mode] = log
+    return out, steps
 
 
-def _shard(args: tuple) -> dict[str, list[dict]]:
+def _shard(args: tuple) -> tuple[dict, dict]:
     torch.set_num_threads(1)
     return _records(*args)
 
@@ -194,17 +234,20 @@ def sanity(
     seed: int = 0,
     modes: tuple[str, ...] = MODES,
     workers: int = 1,
+    actions: bool = False,
 ) -> dict[str, dict]:
     """Means (rates x100) per mode over the first `episodes` held-out episodes, each with `stderr`
     (`standard_errors`); with both `oracle` and `random`, the oracle's entry also has `gap_vs_random`
     (SR points) and `gap_stderr` (over the paired per-episode differences, ddof 1). With `workers` > 1
-    the episodes are split over that many spawned processes (one torch thread each; same results)."""
+    the episodes are split over that many spawned processes (one torch thread each; same results).
+    With `actions`, every mode's entry also has `actions`: `action_table` of its steps (an extra
+    render per step, to count the goal's patches)."""
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
         raise ValueError(f"modes must be a non-empty subset of {', '.join(MODES)}, got {list(modes)}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    args = (checkpoint, style, episodes, ratio, success_distance, max_steps, seed, tuple(modes))
+    args = (checkpoint, style, episodes, ratio, success_distance, max_steps, seed, tuple(modes), actions)
     n = min(workers, episodes)
     if n == 1:
         parts = [_records(*args)]
@@ -214,8 +257,11 @@ def sanity(
         with multiprocessing.get_context("spawn").Pool(n) as pool:
             bounds = [episodes * i // n for i in range(n + 1)]  # contiguous shards, in episode order
             parts = pool.map(_shard, [(*args, slice(a, b)) for a, b in zip(bounds, bounds[1:])])
-    records = {m: [r for p in parts for r in p[m]] for m in modes}
+    records = {m: [r for p, _ in parts for r in p[m]] for m in modes}
     out = {m: {**aggregate(rs), "stderr": standard_errors(rs)} for m, rs in records.items()}
+    if actions:
+        for m in modes:
+            out[m]["actions"] = action_table([s for _, steps in parts for s in steps[m]])
     if {"oracle", "random"} <= set(modes):
         gap, gap_se = paired_gap(records["oracle"], records["random"])
         out["oracle"].update(gap_vs_random=gap, gap_stderr=gap_se)
@@ -242,6 +288,7 @@ def main() -> None:
     ap.add_argument("--max-steps", type=int, default=200, help="per episode (an agent that never stops costs 500)")
     ap.add_argument("--modes", default=",".join(MODES), help="comma-separated subset of " + ", ".join(MODES))
     ap.add_argument("--workers", type=int, default=1, help="processes (one torch thread each)")
+    ap.add_argument("--actions", action="store_true", help="also tabulate agent vs teacher actions per step")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args()
     if args.episodes < 1:
@@ -256,6 +303,7 @@ def main() -> None:
         args.max_steps,
         modes=modes,
         workers=args.workers,
+        actions=args.actions,
     )
     print(
         f"{args.episodes} val_unseen {args.style} episodes, greedy decoding, success within {args.success_distance:g} m"
@@ -271,6 +319,13 @@ def main() -> None:
         gap, se = res["oracle"]["gap_vs_random"], res["oracle"]["gap_stderr"]
         verdict = "passes" if gap >= 10 else "fails"
         print(f"oracle - random: {gap:+.1f} ± {se:.1f} SR points (paired s.e.; {verdict} the >= 10 check)")
+    if args.actions:
+        print(
+            "agent vs teacher per step, by patches the goal covers; rows teacher, columns agent (stop fwd left right)"
+        )
+        for mode, m in res.items():
+            for bucket, t in m["actions"].items():
+                print(f"  {mode} goal {bucket}: {t['steps']} steps, agree {t['agreement']:.2f}, {t['confusion']}")
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=2))
 
