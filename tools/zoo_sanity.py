@@ -125,11 +125,19 @@ class Observed:
     """Env wrapper for one mode: blanks frames (`blind`) or records each frame's oracle patch changes;
     with `steps` (a list) it also appends, per executed step, (patches the goal covers in the frame
     of that step, the search teacher's action there, the agent's action; the agent may have decoded
-    the action with its chunk at an earlier frame)."""
+    the action with its chunk at an earlier frame). The teacher stops as in training, at
+    `conf/train_zoo.yaml`'s `teacher_stop`."""
 
     def __init__(self, env: MiniWorldVLN, mode: str, changes: list, grid: int, steps: list | None = None):
         self.env, self.mode, self.changes, self.grid, self.steps = env, mode, changes, grid, steps
         self.without, self.teacher, self.goal = GoalRemoved(env), None, 0
+        if steps is not None:
+            from omegaconf import OmegaConf
+
+            from tools.train_zoo import ROOT, Teacher  # train_zoo imports this module
+
+            stop = float(OmegaConf.load(ROOT / "conf" / "train_zoo.yaml").teacher_stop)
+            self._teacher = lambda: Teacher(env, search=True, stop=stop)
 
     def _see(self, obs: np.ndarray) -> np.ndarray:
         if self.mode == "oracle" or self.steps is not None:
@@ -143,9 +151,7 @@ class Observed:
         self.changes.clear()
         obs = self._see(self.env.reset(episode))
         if self.steps is not None:
-            from tools.train_zoo import Teacher  # train_zoo imports this module
-
-            self.teacher = Teacher(self.env, search=True, stop=TEACHER_STOP)
+            self.teacher = self._teacher()
         return obs
 
     def step(self, action):
@@ -158,7 +164,6 @@ class Observed:
         return getattr(self.env, name)
 
 
-TEACHER_STOP = 0.5  # m, `conf/train_zoo.yaml` teacher_stop
 BUCKETS = {"0": (0, 0), "1-2": (1, 2), "3-5": (3, 5), "6+": (6, None)}  # patches the goal covers
 
 
