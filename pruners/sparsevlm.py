@@ -161,7 +161,11 @@ class SparseVLMPruner(LLMPruner):
     """SparseVLM v1.5: raters from the LLM input embeddings (text = everything after the last
     visual token), then after `layers` (upstream 2, 6 and 15) keep `keep_schedule` tokens by `visual_relevance`
     of that layer's attention and insert the recycled clusters after the kept visual tokens;
-    positions are renumbered contiguously, as upstream."""
+    positions are renumbered contiguously, as upstream.
+
+    An LM too shallow for three stages (e.g. the zoo agent's 3 layers: `layers=[0, 1]`) takes one
+    or two ascending layers; stage i then keeps the schedule's i-th count (an extension: upstream
+    always prunes three times)."""
 
     renumber_positions = True
 
@@ -170,23 +174,26 @@ class SparseVLMPruner(LLMPruner):
         self.recycle = bool(recycle)
         layers = tuple(layers)
         if (
-            len(layers) != len(PRUNE_LAYERS)
+            not 1 <= len(layers) <= len(PRUNE_LAYERS)
             or any(not isinstance(x, int) or x < 0 for x in layers)
             or list(layers) != sorted(set(layers))
         ):
-            raise ValueError(f"layers must be {len(PRUNE_LAYERS)} ascending decoder layer indices >= 0, got {layers}")
+            raise ValueError(
+                f"layers must be 1 to {len(PRUNE_LAYERS)} ascending decoder layer indices >= 0 "
+                f"(upstream {list(PRUNE_LAYERS)}), got {layers}"
+            )
         self.llm_layers = layers
 
     def prepare_llm(self, inputs_embeds: Tensor, visual_index: Tensor, num_frames: int = 1) -> None:
         super().prepare_llm(inputs_embeds, visual_index, num_frames)
         text = inputs_embeds[:, int(visual_index[-1]) + 1 :]
         self.raters = rater_mask(inputs_embeds[:, visual_index], text)  # (B, T)
-        self.schedule = keep_schedule(int(visual_index.numel()), self.budget)
+        self.schedule = keep_schedule(int(visual_index.numel()), self.budget)[: len(self.llm_layers)]
 
     def visual_counts(self, visual_tokens: int, num_frames: int = 1) -> tuple[int, ...]:
         schedule = keep_schedule(visual_tokens, self.keep_for(visual_tokens // num_frames) * num_frames)
         counts, v = [], visual_tokens
-        for target in schedule:
+        for target in schedule[: len(self.llm_layers)]:
             k = max(1, min(target, v - 1))
             if self.recycle and k < v:
                 n = min(v - k, int((v - k) * RECYCLE_FRACTION) + 1)

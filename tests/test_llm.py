@@ -81,7 +81,9 @@ def test_sparsevlm_prunes_in_stages_and_decodes(lm):
     assert torch.isfinite(logits).all() and [cache.get_seq_length(i) for i in range(4)] == [x + 1 for x in lengths]
 
 
-@pytest.mark.parametrize("name, kw", [("fastv", {}), ("sparsevlm", {"layers": (0, 1, 2)})])
+@pytest.mark.parametrize(
+    "name, kw", [("fastv", {}), ("sparsevlm", {"layers": (0, 1, 2)}), ("sparsevlm", {"layers": (0, 1)})]
+)
 def test_backend_runs_in_llm_pruners(name, kw):
     m = build_backend(
         "streamvln", preset="tiny", window=8, max_new_tokens=3, pruner=build_pruner(name, ratio=0.9, **kw)

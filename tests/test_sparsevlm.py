@@ -101,3 +101,30 @@ def test_pruner_in_llm_flow(gen):
         p.prune_in_llm(3, attn, rand(gen, 1, length, 16), vis)
     with pytest.raises(ValueError, match="text tokens after"):
         p.prepare_llm(emb[:, :80], torch.arange(5, 80), num_frames=1)
+
+
+@pytest.mark.parametrize("layers", [(1,), (0, 1)])
+def test_fewer_stages_for_a_shallow_lm_keep_the_schedules_first_counts(gen, layers):
+    p = build_pruner("sparsevlm", ratio=0.9, layers=list(layers))
+    assert p.llm_layers == layers
+    emb = rand(gen, 1, 4 + 64 + 6, 16)  # 4 prefix tokens, one 8x8 frame, 6 text tokens
+    vis = torch.arange(4, 68)
+    p.prepare_llm(emb, vis, num_frames=1)
+    full = keep_schedule(64, p.budget)
+    assert p.budget == 6 and full == (6, 3, 2) and p.schedule == full[: len(layers)]
+    counts, v = [], 64
+    for i, layer in enumerate(layers):
+        length = 4 + v + 6
+        attn = torch.rand(1, 2, 6, length, generator=gen, dtype=torch.float64).softmax(-1)
+        out = p.prune_in_llm(layer, attn, rand(gen, 1, length, 16), vis)
+        assert out.keep.shape[1] == min(full[i], v - 1)
+        v = out.keep.shape[1] + (0 if out.extra is None else out.extra.shape[1])
+        counts.append(v)
+        vis = torch.arange(4, 4 + v)
+    assert p.visual_counts(64) == tuple(counts)
+
+
+@pytest.mark.parametrize("layers", [[], [0, 1, 2, 3], [1, 0], [2, 2], [-1, 3]])
+def test_layers_must_be_one_to_three_ascending_indices(layers):
+    with pytest.raises(ValueError, match=r"layers must be 1 to 3 ascending decoder layer indices >= 0"):
+        build_pruner("sparsevlm", layers=layers)

@@ -1,4 +1,5 @@
 # SparseVLM v1.5 (ICML 2025): text-rater attention inside the LLM, pruning after layers 2/6/15, token recycling.
 name: sparsevlm
 recycle: true
-layers: [2, 6, 15]   # decoder layers after which it prunes (0-indexed, 32-layer LLaMA upstream)
+layers: [2, 6, 15]   # decoder layers after which it prunes (0-indexed, 32-layer LLaMA upstream); 1-3 ascending
+                     # layers, e.g. [0, 1] for the zoo agent's 3-layer LM
