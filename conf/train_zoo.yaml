@@ -11,6 +11,8 @@ stages:                    # curriculum, in order: episodes from the train split
   - {style: goal, episodes: 800}
 chunk: 4                   # expert actions per call (StreamVLN decodes 4)
 teacher_stop: 0.5          # the teacher stops this close to the goal (inside success_distance)
+teacher_approach: field    # field: the distance field's way to the goal point all along (the shipped agent's);
+                           # object: head for the goal object while it is in view (Teacher; tried: BENCHMARKS.md)
 max_steps: 120             # per training rollout and held-out check (the teacher needs ~26 on goal episodes)
 success_distance: 1.0      # for the held-out checks during training (goal episodes are 3-6 m)
 bc_epochs: 2               # passes over the expert rollouts
@@ -27,6 +29,8 @@ batch_size: 32
 lr: 2.0e-3
 weight_decay: 0.01
 eval_episodes: 50
+eval_skip: 300             # held-out checks on val_unseen episodes after these (zoo_sanity, Table I use them)
+keep: best                 # best: save the best held-out round's weights (ties: the later); last: every round's
 threads: 2                 # torch threads of the training process
 workers: 2                 # processes for rollouts and held-out checks (one thread each); 1: in this process
 device: cpu                # training device (rollout workers always run on the CPU)

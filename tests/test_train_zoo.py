@@ -47,15 +47,18 @@ def _goal_env():
     return env, episode
 
 
-def test_teacher_chunk_is_what_the_teacher_then_does_and_restores_the_agent():
+@pytest.mark.parametrize("approach", ["field", "object"])
+def test_teacher_chunk_is_what_the_teacher_then_does_and_restores_the_agent(approach):
     env, _ = _goal_env()
-    teacher = Teacher(env, search=True, stop=0.5)
+    teacher = Teacher(env, search=True, stop=0.5, approach=approach)
     for _ in range(3):
         teacher.observe()
         env.step(teacher.action())
     pos, heading, seen = env.position.copy(), env.world.agent.dir, teacher.seen
     chunk = teacher.chunk(4)
     assert np.array_equal(env.position, pos) and env.world.agent.dir == heading and teacher.seen == seen
+    steer = teacher.steer  # as the first action left it
+    assert teacher.action() == chunk[0] and teacher.steer == steer
     done = []
     for _ in range(len(chunk)):
         teacher.observe()
@@ -89,6 +92,55 @@ def test_teacher_searches_left_until_the_goal_is_seen_then_stops_inside_its_radi
             break
         env.step(action)
     assert action == 0 and env.geodesic(env.position) < 0.5
+
+
+def _face(env, lm, offset_deg: float) -> None:
+    """Turn the agent so the landmark's centre lies `offset_deg` to its left."""
+    import math
+
+    agent = env.world.agent
+    agent.dir = math.atan2(-(lm.z - agent.pos[2]), lm.x - agent.pos[0]) - math.radians(offset_deg)
+
+
+def test_the_object_teacher_turns_to_the_objects_centre_walks_to_it_and_hands_over_near_the_goal():
+    env, _ = _goal_env()
+    teacher = Teacher(env, search=True, stop=0.5, approach="object")
+    lm = teacher.landmark
+    assert env.geodesic(env.position) > 1.0
+    for offset, want in [(20.0, 2), (-20.0, 3), (7.0, 1), (-7.0, 1)]:  # a turn is 15 degrees
+        _face(env, lm, offset)
+        teacher.observe()
+        assert teacher.seen and teacher.action() == want, offset
+    _face(env, lm, 0.0)
+    teacher.observe()
+    actions, handed = [], None
+    for t in range(200):
+        teacher.observe()
+        actions.append(teacher.action())
+        if handed is None and not teacher.steer:
+            handed = t
+            assert env.geodesic(env.position) <= 1.0  # handed over near the goal (nothing in the way here)
+        if actions[-1] == 0:
+            break
+        env.step(actions[-1])
+    assert actions[-1] == 0 and env.geodesic(env.position) < 0.5 and handed is not None
+    assert set(actions[:handed]) <= {1, 2, 3} and actions[:handed].count(1) >= 4
+
+
+def test_the_object_teacher_hands_over_for_good_when_the_way_to_the_object_is_blocked():
+    env, _ = _goal_env()
+    teacher = Teacher(env, search=True, stop=0.5, approach="object")
+    _face(env, teacher.landmark, 0.0)
+    teacher.observe()
+    env.world.intersect = lambda *a: True  # everything is in the way
+    assert teacher.chunk(4)[0] == env.expert_action(0.5) and not teacher.steer  # the hand-over stands
+    assert teacher.action() == env.expert_action(0.5) and not teacher.steer
+
+
+def test_the_teacher_rejects_an_unknown_approach():
+    env, _ = _goal_env()
+    with pytest.raises(ValueError, match=r"approach='straight': expected 'field' or 'object'"):
+        Teacher(env, search=True, stop=0.5, approach="straight")
 
 
 def test_patch_change_and_the_oracle_keep_the_goal_patches():
@@ -196,6 +248,7 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
             "dagger_steps": 1,
             "dagger_episodes": 2,
             "eval_episodes": 1,
+            "eval_skip": 0,
             "max_steps": 6,
             "batch_size": 4,
             "threads": 1,
@@ -217,6 +270,45 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
     train(cfg, tmp_path / "again")
     again = StreamVLN.from_pretrained(str(tmp_path / "again"), dtype="float32")
     assert all(torch.equal(v, again.state_dict()[k]) for k, v in before.items())  # starts from the checkpoint
+
+
+@pytest.mark.parametrize("keep", ["best", "last"])
+def test_keep_best_saves_the_best_held_out_rounds_weights(tmp_path, monkeypatch, keep):
+    import tools.train_zoo as tz
+
+    _goal_env()
+    scores = iter([50.0, 40.0])
+    saved = []
+    monkeypatch.setattr(tz, "evaluate", lambda *a: {"success": next(scores), "spl": 0.0})
+    monkeypatch.setattr(
+        "tools.make_tiny_checkpoint.save_streamvln",
+        lambda model, out, tower: saved.append({k: v.clone() for k, v in model.state_dict().items()}),
+    )
+    cfg = OmegaConf.load("conf/train_zoo.yaml")
+    cfg.merge_with(
+        {
+            "stages": [{"style": "goal", "episodes": 2}],
+            "bc_epochs": 0.1,
+            "dagger_rounds": 1,
+            "dagger_steps": 2,
+            "dagger_episodes": 1,
+            "eval_episodes": 1,
+            "eval_skip": 0,
+            "max_steps": 4,
+            "batch_size": 2,
+            "threads": 1,
+            "workers": 1,
+            "tracker": "none",
+            "keep": keep,
+        }
+    )
+    del cfg["hydra"]
+    report = tz.train(cfg, tmp_path)
+    stage = json.loads((tmp_path / "train.json").read_text())["stages"][0]
+    assert [r["success"] for r in stage["eval"]] == [50.0, 40.0] and stage == report["stages"][0]
+    assert stage["kept_round"] == (0 if keep == "best" else 1) and len(saved) == (1 if keep == "best" else 2)
+    if keep == "last":  # the DAgger round trained: its weights differ from behaviour cloning's
+        assert any(not torch.equal(v, saved[0][k]) for k, v in saved[1].items())
 
 
 def test_rollouts_and_checks_in_worker_processes_equal_those_in_process():

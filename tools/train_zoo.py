@@ -38,6 +38,7 @@ from omegaconf import DictConfig, OmegaConf
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from eval.envs.base import FORWARD_M, TURN_DEG  # noqa: E402
 from eval.envs.miniworld import MiniWorldVLN, _heading, load_miniworld  # noqa: E402
 from eval.metrics import aggregate  # noqa: E402
 from eval.run import run_episode  # noqa: E402
@@ -73,41 +74,73 @@ class Teacher:
     the success radius, so a learner that stops a step early still succeeds) and, with `search`,
     a visual search first: turn left until the goal landmark has been in view (its centre at least
     5 degrees inside the camera's field; the frames are square, so it spans `cam_fov_y`), since the
-    shortest way round is invisible to a learner that has not seen the object yet."""
+    shortest way round is invisible to a learner that has not seen the object yet.
 
-    def __init__(self, env: MiniWorldVLN, search: bool, stop: float):
-        self.env, self.stop = env, stop
+    With `approach="object"` (and `search`) it then heads for the goal object itself while the
+    object is in view: turn towards its centre when off by more than half a turn, else forward,
+    so its actions follow from where the object's patches lie in the frame (the distance field's
+    way to the goal point in front of the object agrees with that on ~37 % of such steps, this on
+    ~81 %). It hands over to the field for good within `near` m of the goal, or when walking
+    towards the object would hit something."""
+
+    def __init__(self, env: MiniWorldVLN, search: bool, stop: float, approach: str = "field", near: float = 1.0):
+        if approach not in ("field", "object"):
+            raise ValueError(f"approach={approach!r}: expected 'field' or 'object'")
+        self.env, self.stop, self.near = env, stop, near
         self.landmark = goal_landmark(env) if search else None
         self.seen = not search
+        self.steer = approach == "object" and search  # heading for the object (until handed over)
 
     def visible(self) -> bool:
+        return abs(self._bearing()) < math.radians(self.env.world.agent.cam_fov_y / 2 - 5.0)
+
+    def _bearing(self) -> float:
+        """The goal object's centre relative to the heading, in (-pi, pi] (positive: to the left)."""
         agent = self.env.world.agent
         want = _heading(agent.pos, np.array([self.landmark.x, 0.0, self.landmark.z]))
-        off = abs((want - agent.dir + math.pi) % (2 * math.pi) - math.pi)
-        return off < math.radians(agent.cam_fov_y / 2 - 5.0)
+        return (want - agent.dir + math.pi) % (2 * math.pi) - math.pi
 
     def observe(self) -> None:
         """Update what has been seen from the agent's current pose (after every executed step)."""
         self.seen = self.seen or self.visible()
 
     def action(self) -> int:
-        return self.env.expert_action(self.stop) if self.seen else 2
+        if not self.seen:
+            return 2
+        field = self.env.expert_action(self.stop)
+        if not self.steer or field == 0 or not self.visible():
+            return field
+        if self.env.geodesic(self.env.position) <= self.near:
+            self.steer = False
+            return field
+        bearing = self._bearing()
+        if abs(bearing) > math.radians(TURN_DEG / 2):
+            return 2 if bearing > 0 else 3
+        agent = self.env.world.agent
+        if self.env.world.intersect(agent, agent.pos + FORWARD_M * agent.dir_vec, agent.radius):
+            self.steer = False
+            return field
+        return 1
 
     def chunk(self, n: int) -> list[int]:
         """The next `n` actions from the current state (simulated with the env's own collision rules,
-        then the agent is put back); ends at STOP."""
+        then the agent is put back); ends at STOP. A hand-over decided for the first action stands,
+        as if `action` had been called."""
         agent = self.env.world.agent
         pos, heading, seen = agent.pos.copy(), agent.dir, self.seen
         out: list[int] = []
+        steer = self.steer
         try:
             for _ in range(n):
                 self.observe()
                 out.append(self.action())
+                if len(out) == 1:
+                    steer = self.steer
                 if out[-1] == 0:
                     break
                 self.env._move(out[-1])
         finally:
-            agent.pos, agent.dir, self.seen = pos, heading, seen
+            agent.pos, agent.dir, self.seen, self.steer = pos, heading, seen, steer
         return out
 
 
@@ -120,7 +153,7 @@ def rollout(env, episode, model: StreamVLN | None, beta: float, rng, cfg, search
     `cfg.prune_ratios` in every call (`OraclePruner`: the goal's patches, then random others), so the
     teacher also labels the states that an agent seeing few tokens gets into."""
     obs = env.reset(episode)
-    teacher = Teacher(env, search, float(cfg.teacher_stop))
+    teacher = Teacher(env, search, float(cfg.teacher_stop), str(cfg.get("teacher_approach", "field")))
     frames, calls = [obs], []
     share = float(cfg.get("rollout_views", 0))
     view = (
@@ -345,12 +378,21 @@ def train(cfg: DictConfig, out: Path) -> dict:
             logger.log(row, step=step[0])
 
     def checkpoint(index: int, style: str, rounds: list[dict], data: list[Rollout]) -> None:
-        report["stages"][index:] = [{"style": style, "samples": sum(len(r.calls) for r in data), "eval": rounds}]
+        """Record the round; save the weights when they are the ones to keep (`keep`: every round's,
+        or the best held-out SR's so far, ties to the later round)."""
+        srs = [r["success"] for r in rounds]
+        kept = len(rounds) - 1 if cfg.get("keep", "last") == "last" or srs[-1] >= max(srs) else None
+        if kept is None:
+            kept = report["stages"][index]["kept_round"]
+        else:
+            save_streamvln(model, out, tower=f"stprune/siglip-{cfg.preset}")
+        samples = sum(len(r.calls) for r in data)
+        report["stages"][index:] = [{"style": style, "samples": samples, "eval": rounds, "kept_round": kept}]
         report["minutes"] = (time.time() - start) / 60
-        save_streamvln(model, out, tower=f"stprune/siglip-{cfg.preset}")
         (out / "train.json").write_text(json.dumps(report, indent=2))
         print(
-            f"{style}: round {len(rounds) - 1} SR {rounds[-1]['success']:.1f} ({report['minutes']:.1f} min)", flush=True
+            f"{style}: round {len(rounds) - 1} SR {srs[-1]:.1f}, keeping round {kept} ({report['minutes']:.1f} min)",
+            flush=True,
         )
         log({f"{style}/sr": rounds[-1]["success"], f"{style}/spl": rounds[-1]["spl"]})
 
@@ -369,7 +411,8 @@ def train(cfg: DictConfig, out: Path) -> dict:
             rounds_steps = [int(cfg.dagger_steps)] * int(cfg.dagger_rounds)
             optim = optimiser(model, cfg, bc_steps + sum(rounds_steps))  # one schedule for the stage
             fit(model, data, bc_steps, cfg, rng, log, deadline, optim)
-            held_out = load_miniworld("val_unseen", int(cfg.eval_episodes), stage.style)
+            skip = int(cfg.get("eval_skip", 0))  # held-out episodes kept apart for the reported evaluations
+            held_out = load_miniworld("val_unseen", skip + int(cfg.eval_episodes), stage.style)[skip:]
             rounds = [evaluate(model, workers, held_out)]  # round 0: behaviour cloning
             checkpoint(index, stage.style, rounds, data)
             collect_s = 0.0  # the last round's rollout time: no round starts that could not train after them

@@ -125,8 +125,8 @@ class Observed:
     """Env wrapper for one mode: blanks frames (`blind`) or records each frame's oracle patch changes;
     with `steps` (a list) it also appends, per executed step, (patches the goal covers in the frame
     of that step, the search teacher's action there, the agent's action; the agent may have decoded
-    the action with its chunk at an earlier frame). The teacher stops as in training, at
-    `conf/train_zoo.yaml`'s `teacher_stop`."""
+    the action with its chunk at an earlier frame). The teacher is training's, with
+    `conf/train_zoo.yaml`'s `teacher_stop` and `teacher_approach`."""
 
     def __init__(self, env: MiniWorldVLN, mode: str, changes: list, grid: int, steps: list | None = None):
         self.env, self.mode, self.changes, self.grid, self.steps = env, mode, changes, grid, steps
@@ -136,8 +136,9 @@ class Observed:
 
             from tools.train_zoo import ROOT, Teacher  # train_zoo imports this module
 
-            stop = float(OmegaConf.load(ROOT / "conf" / "train_zoo.yaml").teacher_stop)
-            self._teacher = lambda: Teacher(env, search=True, stop=stop)
+            conf = OmegaConf.load(ROOT / "conf" / "train_zoo.yaml")
+            stop, approach = float(conf.teacher_stop), str(conf.teacher_approach)
+            self._teacher = lambda: Teacher(env, search=True, stop=stop, approach=approach)
 
     def _see(self, obs: np.ndarray) -> np.ndarray:
         if self.mode == "oracle" or self.steps is not None:
