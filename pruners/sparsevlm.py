@@ -161,17 +161,18 @@ class SparseVLMPruner(LLMPruner):
     """SparseVLM v1.5: raters from the LLM input embeddings (text = everything after the last
     visual token), then after `layers` (upstream 2, 6 and 15) keep `keep_schedule` tokens by `visual_relevance`
     of that layer's attention and insert the recycled clusters after the kept visual tokens;
-    positions are renumbered contiguously, as upstream.
+    positions are renumbered contiguously, as upstream v1.5 (`renumber=False`: the kept tokens keep
+    their positions, as upstream v2.0; recycled clusters take the last kept visual token's).
 
     An LM too shallow for three stages (e.g. the zoo agent's 3 layers: `layers=[0, 1]`) takes one
     or two ascending layers; stage i then keeps the schedule's i-th count (an extension: upstream
     always prunes three times)."""
 
-    renumber_positions = True
-
-    def __init__(self, recycle: bool = True, layers: tuple[int, ...] | list[int] = PRUNE_LAYERS, **kwargs):
+    def __init__(
+        self, recycle: bool = True, layers: tuple[int, ...] | list[int] = PRUNE_LAYERS, renumber: bool = True, **kwargs
+    ):
         super().__init__(**kwargs)
-        self.recycle = bool(recycle)
+        self.recycle, self.renumber_positions = bool(recycle), bool(renumber)
         layers = tuple(layers)
         if (
             not 1 <= len(layers) <= len(PRUNE_LAYERS)

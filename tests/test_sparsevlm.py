@@ -128,3 +128,33 @@ def test_fewer_stages_for_a_shallow_lm_keep_the_schedules_first_counts(gen, laye
 def test_layers_must_be_one_to_three_ascending_indices(layers):
     with pytest.raises(ValueError, match=r"layers must be 1 to 3 ascending decoder layer indices >= 0"):
         build_pruner("sparsevlm", layers=layers)
+
+
+def test_renumber_false_keeps_the_kept_tokens_positions_in_the_lm():
+    from transformers import Qwen2Config, Qwen2ForCausalLM
+    from transformers.cache_utils import DynamicCache
+
+    from models.llm import LayerwiseLM
+
+    torch.manual_seed(0)
+    cfg = Qwen2Config(
+        vocab_size=50, hidden_size=32, intermediate_size=64, num_hidden_layers=3, num_attention_heads=4,
+        num_key_value_heads=2, attn_implementation="eager",
+    )  # fmt: skip
+    lm = Qwen2ForCausalLM(cfg).eval()
+    emb, visual = torch.randn(1, 3 + 64 + 6, 32), torch.arange(3, 67)
+    seen = []
+    for layer in lm.model.layers:
+        layer.register_forward_hook(lambda m, a, kw, out: seen.append(kw["position_ids"][0].tolist()), with_kwargs=True)
+    for renumber in (True, False):
+        seen.clear()
+        pruner = build_pruner("sparsevlm", ratio=0.9, layers=[0, 1], renumber=renumber, recycle=False)
+        assert pruner.renumber_positions is renumber
+        LayerwiseLM(lm).forward(emb, DynamicCache(), pruner, visual)
+        n1, n2 = len(seen[1]), len(seen[2])
+        assert (n1, n2) == (3 + 6 + 6, 3 + 3 + 6) and seen[0] == list(range(73))
+        if renumber:
+            assert seen[1] == list(range(n1)) and seen[2] == list(range(n2))
+        else:  # the prefix, the kept visual tokens at their own positions, the text at 67..72
+            assert seen[1][:3] == [0, 1, 2] and seen[1][-6:] == list(range(67, 73))
+            assert set(seen[2]) < set(seen[1]) and seen[2] == sorted(seen[2])
