@@ -3,7 +3,7 @@
 defaults:
   - model: streamvln
   - pruner: ours
-  - dataset: miniworld_r2r
+  - dataset: miniworld_goal
   - env: miniworld
   - logger: wandb
   - _self_

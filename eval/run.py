@@ -74,7 +74,10 @@ def build_agent(cfg: DictConfig, device: str | None = None):
         raise KeyError(f"unknown model {name!r}; valid names: {', '.join(sorted(BACKENDS))}")
     cls = BACKENDS[name]
     if checkpoint:
-        return cls.from_pretrained(str(checkpoint), pruner=pruner, dtype=dtype, device=device, **model)
+        path = Path(checkpoint)
+        if not path.is_absolute() and not path.exists() and (ROOT / path).exists():
+            path = ROOT / path  # e.g. the shipped zoo/ agent, run from another folder
+        return cls.from_pretrained(str(path), pruner=pruner, dtype=dtype, device=device, **model)
     return cls.from_preset(preset, seed=cfg.seed, pruner=pruner, **model).to(device)
 
 

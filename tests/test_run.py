@@ -18,7 +18,14 @@ def config(*overrides):
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         return compose(
             config_name="config",
-            overrides=["limit=3", "env=kinematic", "dataset=r2r_sample", "logger=none", *overrides],
+            overrides=[
+                "limit=3",
+                "env=kinematic",
+                "dataset=r2r_sample",
+                "logger=none",
+                "model.checkpoint=null",
+                *overrides,
+            ],
         )
 
 
@@ -34,12 +41,14 @@ def test_the_default_is_the_embedded_miniworld_benchmark():
         cfg = compose(config_name="config")
     assert (cfg.env.name, cfg.dataset.name, cfg.model.name, cfg.pruner.name, cfg.logger.name) == (
         "miniworld",
-        "miniworld_r2r",
+        "miniworld_goal",
         "streamvln",
         "ours",
         "wandb",
     )
     assert cfg.logger.mode == "offline"
+    assert cfg.model.checkpoint == "zoo/streamvln_zoo_miniworld" and (ROOT / cfg.model.checkpoint).is_dir()
+    assert cfg.dataset.count == 300
 
 
 def test_the_env_takes_its_protocol_from_the_dataset_and_its_frame_size_from_the_model(tmp_path, monkeypatch):
@@ -169,6 +178,7 @@ def test_torchrun_shards_episodes_and_rank0_merges(tmp_path):
         "logger=none",
         "limit=5",
         "model.max_new_tokens=2",
+        "model.checkpoint=null",
         f"out_dir={tmp_path / 'multi'}",
     ]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=600)

@@ -25,7 +25,7 @@ import robot_client  # noqa: E402
 import serve  # noqa: E402
 
 # seed 7: a tiny random StreamVLN that moves (most seeds STOP at once), ours at 0.9 keeps 72 of 729
-OVERRIDES = ["seed=7", "pruner=ours", "ratio=0.9", "serve.mode=chunk", "serve.max_steps=100"]
+OVERRIDES = ["seed=7", "model.checkpoint=null", "pruner=ours", "ratio=0.9", "serve.mode=chunk", "serve.max_steps=100"]
 
 
 def config(*overrides):

@@ -65,7 +65,13 @@ def record_frames(n: int, source: str, size: int) -> list[np.ndarray]:
 
 def overrides(pruner: str, args) -> list[str]:
     """The `conf/serve.yaml` overrides of one benchmarked server (and of its direct twin)."""
-    return [f"pruner={pruner}", f"ratio={args.ratio}", f"seed={args.seed}", f"serve.model_thread={not args.inline}"]
+    return [
+        "model.checkpoint=null",
+        f"pruner={pruner}",
+        f"ratio={args.ratio}",
+        f"seed={args.seed}",
+        f"serve.model_thread={not args.inline}",
+    ]
 
 
 def config(overrides: list[str]):

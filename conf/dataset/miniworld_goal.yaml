@@ -3,7 +3,7 @@
 # starts) and 120 steps (the teacher needs ~26); the env takes both from here.
 name: miniworld_goal
 split: val_unseen
-count: 30
+count: 300
 style: goal
 success_distance: 1.0
 max_steps: 120

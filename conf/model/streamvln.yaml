@@ -1,7 +1,7 @@
 # StreamVLN-architecture agent (models/streamvln.py). checkpoint: a released folder, else the preset.
 name: streamvln
-preset: tiny          # tiny | small | full (random init, seeded)
-checkpoint: null
+preset: tiny          # tiny | small | full | zoo_miniworld (random init, seeded): used when checkpoint is null
+checkpoint: zoo/streamvln_zoo_miniworld  # the trained zoo agent (relative: to the project root); null: the preset
 dtype: float32        # float32 | bfloat16 | float16 (checkpoints)
 device: cpu
 spatial_pool: null    # bilinear | none | null: the checkpoint's (mm_spatial_pool_mode) or the preset's own
