@@ -3,6 +3,8 @@ defaults:
   - model: streamvln
   - _self_
 
+model:
+  checkpoint: null         # the seeded preset (the zoo agent: model.checkpoint=zoo/streamvln_zoo_miniworld)
 pruners: [none, ours, sparsevlm, divprune, vispruner]
 pruner_args:               # per-method settings for this model (the tiny LLM has 4 decoder layers)
   sparsevlm: {layers: [0, 1, 2]}
