@@ -235,9 +235,8 @@ def test_a_batch_scores_each_call_as_it_scores_alone():
     assert together == pytest.approx(np.dot(alone, tokens) / sum(tokens), rel=1e-5)
 
 
-def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
-    from tools.train_zoo import train
-
+def _short_run_config(**settings):
+    """conf/train_zoo.yaml shrunk to a run of seconds: behaviour cloning and one DAgger round."""
     _goal_env()  # skips without MiniWorld rendering
     cfg = OmegaConf.load("conf/train_zoo.yaml")
     cfg.merge_with(
@@ -254,10 +253,17 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
             "threads": 1,
             "workers": 1,
             "tracker": "none",
-            "prune_fraction": 0.5,  # the pruned-view path too
+            **settings,
         }
     )
     del cfg["hydra"]
+    return cfg
+
+
+def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
+    from tools.train_zoo import train
+
+    cfg = _short_run_config(prune_fraction=0.5)  # the pruned-view path too
     report = train(cfg, tmp_path)
     saved = json.loads((tmp_path / "train.json").read_text())
     assert [len(s["eval"]) for s in saved["stages"]] == [2] and saved["stages"] == report["stages"]
@@ -276,7 +282,6 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
 def test_keep_best_saves_the_best_held_out_rounds_weights(tmp_path, monkeypatch, keep):
     import tools.train_zoo as tz
 
-    _goal_env()
     scores = iter([50.0, 40.0])
     saved = []
     monkeypatch.setattr(tz, "evaluate", lambda *a: {"success": next(scores), "spl": 0.0})
@@ -284,25 +289,7 @@ def test_keep_best_saves_the_best_held_out_rounds_weights(tmp_path, monkeypatch,
         "tools.make_tiny_checkpoint.save_streamvln",
         lambda model, out, tower: saved.append({k: v.clone() for k, v in model.state_dict().items()}),
     )
-    cfg = OmegaConf.load("conf/train_zoo.yaml")
-    cfg.merge_with(
-        {
-            "stages": [{"style": "goal", "episodes": 2}],
-            "bc_epochs": 0.1,
-            "dagger_rounds": 1,
-            "dagger_steps": 2,
-            "dagger_episodes": 1,
-            "eval_episodes": 1,
-            "eval_skip": 0,
-            "max_steps": 4,
-            "batch_size": 2,
-            "threads": 1,
-            "workers": 1,
-            "tracker": "none",
-            "keep": keep,
-        }
-    )
-    del cfg["hydra"]
+    cfg = _short_run_config(keep=keep)
     report = tz.train(cfg, tmp_path)
     stage = json.loads((tmp_path / "train.json").read_text())["stages"][0]
     assert [r["success"] for r in stage["eval"]] == [50.0, 40.0] and stage == report["stages"][0]

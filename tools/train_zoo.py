@@ -38,7 +38,7 @@ from omegaconf import DictConfig, OmegaConf
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from eval.envs.base import FORWARD_M, TURN_DEG  # noqa: E402
+from eval.envs.base import TURN_DEG  # noqa: E402
 from eval.envs.miniworld import MiniWorldVLN, _heading, load_miniworld  # noqa: E402
 from eval.metrics import aggregate  # noqa: E402
 from eval.run import run_episode  # noqa: E402
@@ -116,8 +116,7 @@ class Teacher:
         bearing = self._bearing()
         if abs(bearing) > math.radians(TURN_DEG / 2):
             return 2 if bearing > 0 else 3
-        agent = self.env.world.agent
-        if self.env.world.intersect(agent, agent.pos + FORWARD_M * agent.dir_vec, agent.radius):
+        if self.env.ahead() is None:
             self.steer = False
             return field
         return 1
@@ -381,11 +380,10 @@ def train(cfg: DictConfig, out: Path) -> dict:
         """Record the round; save the weights when they are the ones to keep (`keep`: every round's,
         or the best held-out SR's so far, ties to the later round)."""
         srs = [r["success"] for r in rounds]
-        kept = len(rounds) - 1 if cfg.get("keep", "last") == "last" or srs[-1] >= max(srs) else None
-        if kept is None:
-            kept = report["stages"][index]["kept_round"]
-        else:
+        save = cfg.get("keep", "last") == "last" or srs[-1] >= max(srs)
+        if save:
             save_streamvln(model, out, tower=f"stprune/siglip-{cfg.preset}")
+        kept = len(rounds) - 1 if save else report["stages"][index]["kept_round"]
         samples = sum(len(r.calls) for r in data)
         report["stages"][index:] = [{"style": style, "samples": samples, "eval": rounds, "kept_round": kept}]
         report["minutes"] = (time.time() - start) / 60
@@ -394,7 +392,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
             f"{style}: round {len(rounds) - 1} SR {srs[-1]:.1f}, keeping round {kept} ({report['minutes']:.1f} min)",
             flush=True,
         )
-        log({f"{style}/sr": rounds[-1]["success"], f"{style}/spl": rounds[-1]["spl"]})
+        log({f"{style}/sr": srs[-1], f"{style}/spl": rounds[-1]["spl"]})
 
     try:
         for index, stage in enumerate(cfg.stages):

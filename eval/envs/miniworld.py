@@ -363,11 +363,17 @@ class MiniWorldVLN(VLNEnv):
         d = self.field[self.grid.cell(float(p[0]), float(p[2]))]
         return float(d) if np.isfinite(d) else float(np.linalg.norm((np.asarray(p) - self.goal)[[0, 2]]))
 
+    def ahead(self) -> np.ndarray | None:
+        """Where MOVE_FORWARD would take the agent, or None when something is in the way."""
+        agent = self.world.agent
+        new = agent.pos + FORWARD_M * agent.dir_vec
+        return None if self.world.intersect(agent, new, agent.radius) else new
+
     def _move(self, action: int) -> None:
         agent = self.world.agent
         if action == 1:
-            new = agent.pos + FORWARD_M * agent.dir_vec
-            if not self.world.intersect(agent, new, agent.radius):
+            new = self.ahead()
+            if new is not None:
                 agent.pos = new
         else:
             agent.dir += math.radians(TURN_DEG if action == 2 else -TURN_DEG)
