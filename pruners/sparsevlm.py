@@ -189,12 +189,16 @@ class SparseVLMPruner(LLMPruner):
         super().prepare_llm(inputs_embeds, visual_index, num_frames)
         text = inputs_embeds[:, int(visual_index[-1]) + 1 :]
         self.raters = rater_mask(inputs_embeds[:, visual_index], text)  # (B, T)
-        self.schedule = keep_schedule(int(visual_index.numel()), self.budget)[: len(self.llm_layers)]
+        self.schedule = self._stage_targets(int(visual_index.numel()), self.budget)
+
+    def _stage_targets(self, num_tokens: int, keep: int) -> tuple[int, ...]:
+        """`keep_schedule`'s counts for this pruner's stages (its first `len(layers)`)."""
+        return keep_schedule(num_tokens, keep)[: len(self.llm_layers)]
 
     def visual_counts(self, visual_tokens: int, num_frames: int = 1) -> tuple[int, ...]:
-        schedule = keep_schedule(visual_tokens, self.keep_for(visual_tokens // num_frames) * num_frames)
+        schedule = self._stage_targets(visual_tokens, self.keep_for(visual_tokens // num_frames) * num_frames)
         counts, v = [], visual_tokens
-        for target in schedule[: len(self.llm_layers)]:
+        for target in schedule:
             k = max(1, min(target, v - 1))
             if self.recycle and k < v:
                 n = min(v - k, int((v - k) * RECYCLE_FRACTION) + 1)
