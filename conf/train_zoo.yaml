@@ -20,7 +20,7 @@ dagger_rounds: 4
 dagger_episodes: 300
 dagger_steps: 1000         # updates per DAgger round, on the union of all rollouts so far
 beta: 0.3                  # expert's share of executed actions in DAgger rollouts
-prune_fraction: 0.0        # share of training batches whose calls see only some patches per frame (at their unpruned
+prune_fraction: 0.0        # share of training calls that see only some patches per frame (at their unpruned
 prune_ratios: [0.7, 0.8, 0.9]  # positions): the goal object's patches, then random ones, at one of these ratios
                            # (0.5 was tried: BENCHMARKS.md, model-zoo section; 0 reproduces the shipped agent)
 rollout_views: 0.0         # share of DAgger rollouts in which the agent acts on such views in every call (so the

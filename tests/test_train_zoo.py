@@ -35,31 +35,6 @@ def test_fitting_two_calls_makes_the_agent_execute_them():
     assert [m.act(f) for f in frames[:8]] == [1, 1, 2, 3, 3, 3, 1, 0]
 
 
-def test_fit_prunes_whole_batches(monkeypatch):
-    """With `prune_fraction` 0.5 about half the batches see pruned views, every call of such a batch
-    (so the batch pads to a short length); the others see every patch."""
-    import tools.train_zoo as tz
-
-    seen = []
-
-    def loss(m, batch, views=None):  # records the views; a zero loss that still has a gradient
-        seen.append(views)
-        return m.llm.lm_head.weight.sum() * 0
-
-    monkeypatch.setattr(tz, "batch_loss", loss)
-    rng = np.random.default_rng(0)
-    frames = rng.integers(0, 256, (9, 112, 112, 3), dtype=np.uint8)
-    calls = [(t, [1, 1, 2, 3]) for t in range(8)]
-    ro = Rollout("go to the red box and stop.", frames, calls, rng.random((9, 64)))
-    m = StreamVLN.from_preset("zoo_miniworld", seed=1)
-    cfg = OmegaConf.create({"batch_size": 4, "lr": 1e-3, "weight_decay": 0.0, "prune_fraction": 0.5})
-    cfg.prune_ratios = [0.9]
-    fit(m, [ro], 200, cfg, np.random.default_rng(1), lambda row: None, deadline=float("inf"))
-    pruned = [v for v in seen if v is not None]
-    assert 70 < len(pruned) < 130 and len(seen) == 200
-    assert all(len(v) == 4 and all(w is not None and len(w[-1]) == 6 for w in v) for v in pruned)
-
-
 def _goal_env():
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
 
@@ -209,8 +184,11 @@ def test_pruned_views_keep_the_budget_and_the_goal():
     change = np.zeros((10, 64))
     change[:, [5, 40]] = 3.0
     ro = Rollout("go to the red box and stop.", np.zeros((10, 8, 8, 3), np.uint8), [], change)
-    assert pruned_view(Rollout("x", ro.frames, []), 8, 4, 64, 4, [0.9], rng) is None  # no goal record
-    view = pruned_view(ro, 8, 4, 64, 4, [0.9], rng)  # memory frames 0, 2, 4, 6 and the current one
+    never = OmegaConf.create({"prune_fraction": 0.0, "prune_ratios": [0.9]})
+    always = OmegaConf.create({"prune_fraction": 1.0, "prune_ratios": [0.9]})
+    assert pruned_view(ro, 8, 4, 64, 4, never, rng) is None
+    assert pruned_view(Rollout("x", ro.frames, []), 8, 4, 64, 4, always, rng) is None  # no goal record
+    view = pruned_view(ro, 8, 4, 64, 4, always, rng)  # memory frames 0, 2, 4, 6 and the current one
     assert len(view) == 5 and all(len(v) == 6 and {5, 40} <= set(v.tolist()) for v in view)
 
 
@@ -223,8 +201,9 @@ def test_a_pruned_training_view_scores_what_the_pruned_agent_computes():
     frames = rng.integers(0, 256, (5, 112, 112, 3), dtype=np.uint8)
     change = rng.random((5, 64)) + 0.1  # every patch "changes": the view and the oracle rank alike
     ro = Rollout("go to the red box and stop.", frames, [], change)
+    cfg = OmegaConf.create({"prune_fraction": 1.0, "prune_ratios": [0.9]})
     m = StreamVLN.from_preset("zoo_miniworld", seed=4)
-    view = pruned_view(ro, 4, m.window_size, 64, m.num_history, [0.9], rng)
+    view = pruned_view(ro, 4, m.window_size, 64, m.num_history, cfg, rng)
     oracle = OraclePruner(list(change), ratio=0.9)
     m.set_pruner(oracle)
     m.reset(ro.instruction)

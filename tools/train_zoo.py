@@ -200,13 +200,13 @@ def target_ids(model: StreamVLN, chunk: list[int]) -> list[int]:
     return model.tokenizer(text, add_special_tokens=False).input_ids
 
 
-def pruned_view(ro: Rollout, t: int, window: int, n: int, history: int, ratios, rng) -> list[np.ndarray] | None:
-    """The kept patches of each frame of the call at step `t` (memory frames, then the current one) at a
-    ratio drawn from `ratios`: the goal object's patches, then others at random (`goal_first`); None for
-    a rollout without a goal record."""
-    if ro.goal_change is None:
+def pruned_view(ro: Rollout, t: int, window: int, n: int, history: int, cfg, rng) -> list[np.ndarray] | None:
+    """With probability `cfg.prune_fraction` (rollouts with `goal_change` only), the kept patches of
+    each frame of the call at step `t` (memory frames, then the current one) at a ratio drawn from
+    `cfg.prune_ratios`: the goal object's patches, then others at random (`goal_first`); else None."""
+    if ro.goal_change is None or rng.random() >= float(cfg.get("prune_fraction", 0)):
         return None
-    k = keep_count(n, float(rng.choice(list(ratios))))
+    k = keep_count(n, float(rng.choice(list(cfg.prune_ratios))))
     frames = [*memory_frames(t, history, window), t]
     return [goal_first(ro.goal_change[i], k, rng.random(n)) for i in frames]
 
@@ -277,10 +277,8 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
             order += rng.permutation(len(items)).tolist()
         batch = [items[i] for i in order[: cfg.batch_size]]
         del order[: cfg.batch_size]
-        views = None  # a share `prune_fraction` of the batches is pruned as a whole: they pad to a short length
-        if rng.random() < float(cfg.get("prune_fraction", 0)):
-            shape = (model.window_size, model.grid**2, model.num_history)
-            views = [pruned_view(ro, t, *shape, cfg.prune_ratios, rng) for ro, t, _ in batch]
+        grid = (model.grid**2, model.num_history)
+        views = [pruned_view(ro, t, model.window_size, *grid, cfg, rng) for ro, t, _ in batch]
         loss = batch_loss(model, batch, views)
         opt.zero_grad(set_to_none=True)
         loss.backward()
