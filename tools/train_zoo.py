@@ -91,8 +91,10 @@ class Teacher:
         self.seen = not search
         self.steer = approach == "object" and search  # heading for the object (until handed over)
 
-    def visible(self) -> bool:
-        return abs(self._bearing()) < math.radians(self.env.world.agent.cam_fov_y / 2 - 5.0)
+    def visible(self, bearing: float | None = None) -> bool:
+        """Whether the goal object's centre is in view (at `bearing`, default: the current one)."""
+        bearing = self._bearing() if bearing is None else bearing
+        return abs(bearing) < math.radians(self.env.world.agent.cam_fov_y / 2 - 5.0)
 
     def _bearing(self) -> float:
         """The goal object's centre relative to the heading, in (-pi, pi] (positive: to the left)."""
@@ -108,12 +110,14 @@ class Teacher:
         if not self.seen:
             return 2
         field = self.env.expert_action(self.stop)
-        if not self.steer or field == 0 or not self.visible():
+        if not self.steer or field == 0:
+            return field
+        bearing = self._bearing()
+        if not self.visible(bearing):
             return field
         if self.env.geodesic(self.env.position) <= self.near:
             self.steer = False
             return field
-        bearing = self._bearing()
         if abs(bearing) > math.radians(TURN_DEG / 2):
             return 2 if bearing > 0 else 3
         if self.env.ahead() is None:
