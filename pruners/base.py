@@ -116,7 +116,8 @@ class FramePruner(Pruner):
         if k == n:
             return Selection.full(batch)
         sig = self.signal(batch.features, batch.global_token, batch.attention)
-        sel = Selection(*self.pick(batch.features, sig, k))
+        kept, tokens = self.pick(batch.features, sig, k)
+        sel = Selection(kept, current_tokens=tokens)
         if t == 0:
             return sel
         hist_sig = self.signal(batch.history, batch.history_global, batch.history_attention)

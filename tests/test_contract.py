@@ -6,7 +6,16 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from pruners import LLMPruner, Selection, TokenBatch, build_pruner, keep_count, list_pruners, register_pruner
+from pruners import (
+    LLMPruner,
+    Selection,
+    TokenBatch,
+    build_pruner,
+    keep_count,
+    list_pruners,
+    merge_into_kept,
+    register_pruner,
+)
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "pruner"
 FRAME_PRUNERS = [n for n in list_pruners() if n != "none" and not issubclass(type(build_pruner(n)), LLMPruner)]
@@ -42,6 +51,25 @@ def test_unknown_and_duplicate_names():
         build_pruner("nope")
     with pytest.raises(ValueError, match="already registered"):
         register_pruner("ours")(type("X", (), {}))
+
+
+@pytest.mark.parametrize("name", FRAME_PRUNERS)
+def test_current_frame_selection_with_and_without_history(gen, name):
+    """The first call of an episode has no memory frames: the current frame's selection (and its
+    merged tokens, for merging pruners) is the one the same frame gets with history."""
+    batch = make_batch(gen)
+    alone = TokenBatch(batch.features, attention=batch.attention, grid=(7, 7))
+    p = from_conf(name, ratio=0.8)
+    with_history, first = p.select(batch), p.select(alone)
+    assert first.history is None and first.history_tokens is None
+    cur, hist = first.gather(alone)
+    assert hist is None and cur.shape == (2, keep_count(49, 0.8), 16)
+    assert torch.equal(first.current, with_history.current)
+    torch.testing.assert_close(cur, with_history.gather(batch)[0])
+    if name in ("ours_merge", "visionzip"):  # merged tokens replace the kept features
+        assert first.current_tokens is not None and with_history.current_tokens is not None
+    if name == "ours_merge":
+        torch.testing.assert_close(cur, merge_into_kept(batch.features, first.current))
 
 
 @pytest.mark.parametrize("name", FRAME_PRUNERS)
