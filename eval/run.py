@@ -62,6 +62,15 @@ def model_settings(model_cfg: DictConfig) -> dict:
     return {k: v for k, v in OmegaConf.to_container(model_cfg, resolve=True).items() if v is not None}
 
 
+def checkpoint_path(checkpoint: str) -> Path:
+    """A checkpoint folder as given, or relative to the project root (the shipped zoo/ agent, run
+    from another folder)."""
+    path = Path(checkpoint)
+    if not path.is_absolute() and not path.exists() and (ROOT / path).exists():
+        return ROOT / path
+    return path
+
+
 def build_agent(cfg: DictConfig, device: str | None = None):
     """The backend with its pruner: from a checkpoint folder if given, else the seeded preset."""
     params = OmegaConf.to_container(cfg.pruner, resolve=True)
@@ -74,10 +83,7 @@ def build_agent(cfg: DictConfig, device: str | None = None):
         raise KeyError(f"unknown model {name!r}; valid names: {', '.join(sorted(BACKENDS))}")
     cls = BACKENDS[name]
     if checkpoint:
-        path = Path(checkpoint)
-        if not path.is_absolute() and not path.exists() and (ROOT / path).exists():
-            path = ROOT / path  # e.g. the shipped zoo/ agent, run from another folder
-        return cls.from_pretrained(str(path), pruner=pruner, dtype=dtype, device=device, **model)
+        return cls.from_pretrained(str(checkpoint_path(checkpoint)), pruner=pruner, dtype=dtype, device=device, **model)
     return cls.from_preset(preset, seed=cfg.seed, pruner=pruner, **model).to(device)
 
 

@@ -63,22 +63,27 @@ def step_flops(
     text_tokens: int,
     pruner: str | Pruner | None = None,
     num_frames: int = 1,
+    model: nn.Module | None = None,
 ) -> dict:
     """FLOPs of one step: `vision` (the tower on one new frame; history frames come from the
     cache), `projector` (on `visual_tokens` tokens), `llm` (prefill of `visual_tokens +
     text_tokens`; with an in-LLM pruner (FastV, SparseVLM) the layers after each of its pruning
     layers see the fewer tokens it keeps, `num_frames` frames setting its budget), `pruner` (a
     vision-side pruner's selection on random features of the backend's shapes: current frame +
-    the StreamVLN memory; in-LLM selections are not counted), `total`."""
+    the StreamVLN memory; in-LLM selections are not counted), `total`. `model`: count on this
+    instance's shapes (a loaded checkpoint) instead of the preset's, built on the meta device."""
     if backend not in BACKENDS:
         raise KeyError(f"unknown backend {backend!r}; valid names: {', '.join(sorted(BACKENDS))}")
     for name, v in (("visual_tokens", visual_tokens), ("text_tokens", text_tokens), ("num_frames", num_frames)):
         if not isinstance(v, int) or v < (1 if name == "num_frames" else 0):
             raise ValueError(f"{name} must be an int >= {1 if name == 'num_frames' else 0}, got {v!r}")
     p = build_pruner(pruner) if isinstance(pruner, str) else pruner
-    device = torch.device("meta")
-    with device:
-        model = BACKENDS[backend].from_preset(preset)
+    if model is None:
+        device = torch.device("meta")
+        with device:
+            model = BACKENDS[backend].from_preset(preset)
+    else:
+        device = next(model.parameters()).device
     vcfg = model.vision.config
     pixels = torch.zeros(1, 3, vcfg.image_size, vcfg.image_size, device=device)
     out = {"vision": count_flops(lambda: model.vision.encode(pixels))}

@@ -31,7 +31,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
-from eval.run import model_settings  # noqa: E402
+from eval.run import checkpoint_path, model_settings  # noqa: E402
 from models import BACKENDS  # noqa: E402
 from models.checkpoints import dtype_of  # noqa: E402
 from models.streamvln import history_indices  # noqa: E402
@@ -67,7 +67,7 @@ def encode_history(model, instruction: str, frames: list) -> tuple[list, dict, T
     for f in frames:
         model.frames.add(f)
     current = len(frames) - 1
-    memory = history_indices(current, 8)
+    memory = history_indices(current, getattr(model, "num_history", 8))
     enc = model.frames.tokens(memory + [current])
     batch = TokenBatch(
         enc.features[-1:],
@@ -119,10 +119,16 @@ def efficiency(cfg: DictConfig) -> list[dict]:
     spec = model_settings(cfg.model)
     name, preset = spec.pop("name"), spec.pop("preset")
     device, dtype = torch.device(spec.pop("device", "cpu")), dtype_of(spec.pop("dtype", "float32"))
-    for key in ("checkpoint", "max_new_tokens"):
-        spec.pop(key, None)
-    with device:  # random init directly on the device (the full preset has billions of weights)
-        model = BACKENDS[name].from_preset(preset, seed=cfg.seed, max_new_tokens=cfg.decode_tokens, **spec)
+    checkpoint = spec.pop("checkpoint", None)
+    spec.pop("max_new_tokens", None)
+    if checkpoint:  # trained weights (e.g. the zoo agent), on their own architecture
+        path = checkpoint_path(checkpoint)
+        model = BACKENDS[name].from_pretrained(
+            str(path), dtype=dtype, device=str(device), max_new_tokens=cfg.decode_tokens, **spec
+        )
+    else:
+        with device:  # random init directly on the device (the full preset has billions of weights)
+            model = BACKENDS[name].from_preset(preset, seed=cfg.seed, max_new_tokens=cfg.decode_tokens, **spec)
     model = model.to(dtype=dtype)
     phases = PhaseClock(model, device)
     if hasattr(model, "stop_ids"):  # decode exactly `decode_tokens` for every method
@@ -156,7 +162,8 @@ def efficiency(cfg: DictConfig) -> list[dict]:
         median = t[len(t) // 2]
         prompt = info[p]["prompt_tokens"]
         vis, frames_in = _visual_tokens(model, info[p], pruner)
-        flops = step_flops(name, preset, vis, prompt - vis, pruner, num_frames=frames_in)["total"] / 1e12
+        counted = model if checkpoint else None  # a preset's shapes are counted on the meta device
+        flops = step_flops(name, preset, vis, prompt - vis, pruner, num_frames=frames_in, model=counted)["total"] / 1e12
         rows.append(
             {
                 "method": p,
@@ -242,8 +249,10 @@ def main() -> None:
     @hydra.main(config_path=str(ROOT / "conf"), config_name="profile", version_base="1.3")
     def app(cfg: DictConfig) -> None:
         rows = efficiency(cfg)
+        ckpt = cfg.model.get("checkpoint")
+        source = f"checkpoint={ckpt}" if ckpt else f"preset={cfg.model.preset}"
         header = (
-            f"{cfg.model.name} preset={cfg.model.preset} ratio={cfg.ratio} repeats={cfg.repeats} "
+            f"{cfg.model.name} {source} ratio={cfg.ratio} repeats={cfg.repeats} "
             f"decode_tokens={cfg.decode_tokens} frames={cfg.frames} device={cfg.model.device} "
             f"dtype={cfg.model.dtype} | torch {torch.__version__}, {platform.machine()}, "
             f"{torch.get_num_threads()} threads"

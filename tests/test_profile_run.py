@@ -38,3 +38,28 @@ def test_efficiency_table_runs_and_writes_all_formats(tmp_path):
         assert float(r["ratio"]) == 0.9
     assert int(rows[2]["visual_tokens"]) == 9 * 729 and int(ours["visual_tokens"]) == 9 * 72
     assert (tmp_path / "efficiency.md").read_text().count("|") > 20 and (tmp_path / "efficiency.tex").is_file()
+
+
+def test_efficiency_table_of_a_checkpoint_uses_its_architecture(tmp_path):
+    """`model.checkpoint=` profiles the trained weights (the shipped zoo agent: 8 x 8 patches, 4 memory
+    frames), not the preset's random model."""
+    if importlib.util.find_spec("miniworld") is None:
+        pytest.skip("miniworld is not installed")
+    cmd = [
+        sys.executable,
+        str(ROOT / "profiling" / "run.py"),
+        "model.checkpoint=zoo/streamvln_zoo_miniworld",
+        "pruners=[none,ours]",
+        "repeats=1",
+        "warmup=0",
+        "steps=9",
+        f"out_dir={tmp_path}",
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    if res.returncode and "EGL" in res.stderr:
+        pytest.skip("MiniWorld cannot render here")
+    assert res.returncode == 0, res.stderr[-2000:]
+    rows = list(csv.DictReader(open(tmp_path / "efficiency.csv")))
+    assert [int(r["visual_tokens"]) for r in rows] == [5 * 64, 5 * 6]  # current + 4 memory frames
+    assert "checkpoint=zoo/streamvln_zoo_miniworld" in (tmp_path / "efficiency.md").read_text()
+    assert 0 < float(rows[1]["tflops"]) < float(rows[0]["tflops"])
