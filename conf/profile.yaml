@@ -4,7 +4,8 @@ defaults:
   - _self_
 
 model:
-  checkpoint: null         # the seeded preset (the zoo agent: model.checkpoint=zoo/streamvln_zoo_miniworld)
+  checkpoint: null         # the seeded preset (the zoo agent: model.checkpoint=zoo/streamvln_zoo_miniworld
+                           # 'pruner_args.sparsevlm.layers=[0,1]': its LM has 3 layers)
 pruners: [none, ours, sparsevlm, divprune, vispruner]
 pruner_args:               # per-method settings for this model (the tiny LLM has 4 decoder layers)
   sparsevlm: {layers: [0, 1, 2]}
