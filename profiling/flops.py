@@ -70,7 +70,7 @@ def step_flops(
     text_tokens`; with an in-LLM pruner (FastV, SparseVLM) the layers after each of its pruning
     layers see the fewer tokens it keeps, `num_frames` frames setting its budget), `pruner` (a
     vision-side pruner's selection on random features of the backend's shapes: current frame +
-    the StreamVLN memory; in-LLM selections are not counted), `total`. `model`: count on this
+    the model's memory frames; in-LLM selections are not counted), `total`. `model`: count on this
     instance's shapes (a loaded checkpoint) instead of the preset's, built on the meta device."""
     if backend not in BACKENDS:
         raise KeyError(f"unknown backend {backend!r}; valid names: {', '.join(sorted(BACKENDS))}")
@@ -101,11 +101,12 @@ def step_flops(
     if isinstance(p, FramePruner):
         n = (vcfg.image_size // vcfg.patch_size) ** 2
         gen = torch.Generator().manual_seed(0)
+        t = getattr(model, "num_history", 8)  # NaVILA: StreamVLN's 8
         batch = TokenBatch(
             torch.randn(1, n, vcfg.hidden_size, generator=gen),
             attention=torch.rand(1, n, generator=gen),
-            history=torch.randn(1, 8, n, vcfg.hidden_size, generator=gen),
-            history_attention=torch.rand(1, 8, n, generator=gen),
+            history=torch.randn(1, t, n, vcfg.hidden_size, generator=gen),
+            history_attention=torch.rand(1, t, n, generator=gen),
         )
         out["pruner"] = count_flops(lambda: p.select(batch))
     out["total"] = sum(out.values())
