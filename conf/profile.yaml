@@ -13,7 +13,7 @@ ratio: 0.9
 repeats: 5
 warmup: 1
 frames: miniworld          # miniworld (expert rollout) | random (seeded noise, where EGL is missing)
-steps: 33                  # the measured call opens a window at step 32: 8 memory frames + current
+steps: 33                  # the measured call opens a window at step 32: its memory frames + current
 decode_tokens: 4
 seed: 0
 out_dir: outputs/profile

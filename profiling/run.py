@@ -2,17 +2,18 @@
 
     python profiling/run.py pruners=[none,ours,sparsevlm,divprune,vispruner] ratio=0.9
     python profiling/run.py model=navila model.preset=small repeats=10
+    python profiling/run.py model.checkpoint=zoo/streamvln_zoo_miniworld 'pruner_args.sparsevlm.layers=[0,1]'
 
 Inputs are recorded once: the first `steps` frames of an expert rollout in the embedded MiniWorld
-benchmark. The measured decision is the call that opens a window at step `steps - 1` (8 memory
-frames plus the current frame; history features come from the frame cache, the new frame goes
-through the vision tower). Methods run interleaved (A B C A B C ...) on one model instance whose
-pruner is swapped, every call decodes exactly `decode_tokens` tokens, and the same attention backend
-serves every method. `pruner_ms` times each vision-side pruner's selection alone on the measured
-call's tower features (StreamVLN's memory layout); `prefill_ms` / `decode_ms` split the LLM's time;
-TFLOPs count in-LLM pruners layer by layer. `model.device` / `model.dtype` pick where and in what
-precision it runs (CUDA events time it on a GPU). Writes `efficiency.md`, `efficiency.csv` and
-`efficiency.tex` to `out_dir`.
+benchmark. The measured decision is the call that opens a window at step `steps - 1` (the model's
+memory frames, 8 for StreamVLN's presets, plus the current frame; history features come from the
+frame cache, the new frame goes through the vision tower). Methods run interleaved (A B C A B C ...)
+on one model instance whose pruner is swapped, every call decodes exactly `decode_tokens` tokens,
+and the same attention backend serves every method. `pruner_ms` times each vision-side pruner's
+selection alone on the measured call's tower features (StreamVLN's memory layout); `prefill_ms` /
+`decode_ms` split the LLM's time; TFLOPs count in-LLM pruners layer by layer. `model.device` /
+`model.dtype` pick where and in what precision it runs (CUDA events time it on a GPU). Writes
+`efficiency.md`, `efficiency.csv` and `efficiency.tex` to `out_dir`.
 """
 
 from __future__ import annotations
