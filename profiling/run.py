@@ -157,13 +157,13 @@ def efficiency(cfg: DictConfig) -> list[dict]:
                     times[p][phase].append(value)
             info[p] = dict(model.last_call)
     overhead = pruner_overhead(pruners, history[2], cfg.repeats, device)
+    counted = model if checkpoint else None  # a preset's shapes are counted on the meta device
     rows = []
     for p, pruner in pruners.items():
         t = sorted(times[p]["step"])
         median = t[len(t) // 2]
         prompt = info[p]["prompt_tokens"]
         vis, frames_in = _visual_tokens(model, info[p], pruner)
-        counted = model if checkpoint else None  # a preset's shapes are counted on the meta device
         flops = step_flops(name, preset, vis, prompt - vis, pruner, num_frames=frames_in, model=counted)["total"] / 1e12
         rows.append(
             {

@@ -11,23 +11,21 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_efficiency_table_runs_and_writes_all_formats(tmp_path):
+def _profile(tmp_path, *overrides) -> list[dict]:
+    """Run the app for one interleaved repeat of a 9-step rollout; the rows of its efficiency.csv."""
     if importlib.util.find_spec("miniworld") is None:  # not imported here: pyglet would look for a display
         pytest.skip("miniworld is not installed")
-    cmd = [
-        sys.executable,
-        str(ROOT / "profiling" / "run.py"),
-        "pruners=[none,ours,fastv]",
-        "repeats=1",
-        "warmup=0",
-        "steps=9",
-        f"out_dir={tmp_path}",
-    ]
+    cmd = [sys.executable, str(ROOT / "profiling" / "run.py"), *overrides]
+    cmd += ["repeats=1", "warmup=0", "steps=9", f"out_dir={tmp_path}"]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=600)
     if res.returncode and "EGL" in res.stderr:
         pytest.skip("MiniWorld cannot render here")
     assert res.returncode == 0, res.stderr[-2000:]
-    rows = list(csv.DictReader(open(tmp_path / "efficiency.csv")))
+    return list(csv.DictReader(open(tmp_path / "efficiency.csv")))
+
+
+def test_efficiency_table_runs_and_writes_all_formats(tmp_path):
+    rows = _profile(tmp_path, "pruners=[none,ours,fastv]")
     assert [r["method"] for r in rows] == ["none", "ours", "fastv"]
     none, ours = rows[0], rows[1]
     assert float(none["latency_vs_none"]) == 1.0 and float(ours["tflops"]) < float(none["tflops"])
@@ -43,23 +41,7 @@ def test_efficiency_table_runs_and_writes_all_formats(tmp_path):
 def test_efficiency_table_of_a_checkpoint_uses_its_architecture(tmp_path):
     """`model.checkpoint=` profiles the trained weights (the shipped zoo agent: 8 x 8 patches, 4 memory
     frames), not the preset's random model."""
-    if importlib.util.find_spec("miniworld") is None:
-        pytest.skip("miniworld is not installed")
-    cmd = [
-        sys.executable,
-        str(ROOT / "profiling" / "run.py"),
-        "model.checkpoint=zoo/streamvln_zoo_miniworld",
-        "pruners=[none,ours]",
-        "repeats=1",
-        "warmup=0",
-        "steps=9",
-        f"out_dir={tmp_path}",
-    ]
-    res = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=600)
-    if res.returncode and "EGL" in res.stderr:
-        pytest.skip("MiniWorld cannot render here")
-    assert res.returncode == 0, res.stderr[-2000:]
-    rows = list(csv.DictReader(open(tmp_path / "efficiency.csv")))
+    rows = _profile(tmp_path, "model.checkpoint=zoo/streamvln_zoo_miniworld", "pruners=[none,ours]")
     assert [int(r["visual_tokens"]) for r in rows] == [5 * 64, 5 * 6]  # current + 4 memory frames
     assert "checkpoint=zoo/streamvln_zoo_miniworld" in (tmp_path / "efficiency.md").read_text()
     assert 0 < float(rows[1]["tflops"]) < float(rows[0]["tflops"])
