@@ -7,13 +7,14 @@ model:                     # backend settings over the preset's (null: the prese
 init: null                 # a checkpoint folder to fine-tune (with the preset's backend settings); null: random init
 seed: 0
 out: zoo/streamvln_zoo_miniworld
-stages:                    # curriculum, in order: episodes from the train split of each style
-  - {style: goal, episodes: 800}
+stages:                    # curriculum, in order: episodes from the train split of each style; an entry may
+  - {style: goal, episodes: 800}   # also set success_distance and max_steps (e.g. r2r: 3.0, 250)
 chunk: 4                   # expert actions per call (StreamVLN decodes 4)
 teacher_stop: 0.5          # the teacher stops this close to the goal (inside success_distance)
 teacher_approach: field    # field: the distance field's way to the goal point all along (the shipped agent's);
                            # object: head for the goal object while it is in view (Teacher; tried: BENCHMARKS.md)
-max_steps: 120             # per training rollout and held-out check (the teacher needs ~26 on goal episodes)
+max_steps: 120             # per training rollout and held-out check (the teacher needs ~26 on goal episodes;
+                           # a stage may set its own)
 success_distance: 1.0      # for the held-out checks during training (goal episodes are 3-6 m)
 bc_epochs: 2               # passes over the expert rollouts
 dagger_rounds: 4
@@ -25,6 +26,7 @@ prune_ratios: [0.7, 0.8, 0.9]  # positions): the goal object's patches, then ran
                            # (0.5 was tried: BENCHMARKS.md, model-zoo section; 0 reproduces the shipped agent)
 rollout_views: 0.0         # share of DAgger rollouts in which the agent acts on such views in every call (so the
                            # teacher labels the states an agent seeing few tokens reaches)
+stop_weight: 1.0           # loss weight of the target tokens of chunks that end in STOP (1: the shipped agent's)
 batch_size: 32
 lr: 2.0e-3
 weight_decay: 0.01

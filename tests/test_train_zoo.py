@@ -235,6 +235,22 @@ def test_a_batch_scores_each_call_as_it_scores_alone():
     assert together == pytest.approx(np.dot(alone, tokens) / sum(tokens), rel=1e-5)
 
 
+def test_stop_weight_weighs_the_tokens_of_chunks_that_end_in_stop():
+    rng = np.random.default_rng(1)
+    ro = Rollout("go to the red box and stop.", rng.integers(0, 256, (12, 112, 112, 3), dtype=np.uint8), [])
+    m = StreamVLN.from_preset("zoo_miniworld", seed=2)
+    items = [(ro, 0, [2, 2, 2, 2]), (ro, 9, [1, 0]), (ro, 2, [0])]
+    with torch.no_grad():
+        alone = np.array([batch_loss(m, [it]).item() for it in items], dtype=np.float64)
+        tokens = np.array([len(target_ids(m, it[2])) for it in items], dtype=np.float64)
+        weighted = batch_loss(m, items, stop_weight=3.0).item()
+    w = tokens * np.array([1.0, 3.0, 3.0])
+    assert weighted == pytest.approx(np.dot(alone, w) / w.sum(), rel=1e-5)
+    assert weighted != pytest.approx(np.dot(alone, tokens) / tokens.sum(), rel=1e-3)
+    with pytest.raises(ValueError, match="stop_weight must be > 0, got 0.0"):
+        batch_loss(m, items, stop_weight=0.0)
+
+
 def _short_run_config(**settings):
     """conf/train_zoo.yaml shrunk to a run of seconds: behaviour cloning and one DAgger round."""
     _goal_env()  # skips without MiniWorld rendering
@@ -412,3 +428,47 @@ def test_goal_removed_takes_out_the_goal_landmark_even_when_another_object_is_ne
     assert np.hypot(gone.pos[0] - lm.x, gone.pos[2] - lm.z) < 1e-6 and world.entities == before
     env.reset(load_miniworld("val_unseen", 1, "goal")[0])  # the next episode: its own goal object
     assert remover.landmark() is not lm and remover.landmark() == goal_landmark(env)
+
+
+def test_a_stage_sets_its_own_success_radius_and_step_limit():
+    from tools.train_zoo import stage_config
+
+    cfg = OmegaConf.create({"success_distance": 1.0, "max_steps": 120, "lr": 1e-3})
+    r2r = stage_config(
+        cfg, OmegaConf.create({"style": "r2r", "episodes": 5, "success_distance": 3.0, "max_steps": 250})
+    )
+    goal = stage_config(cfg, OmegaConf.create({"style": "goal", "episodes": 5}))
+    assert (r2r.success_distance, r2r.max_steps, r2r.lr) == (3.0, 250, 1e-3)
+    assert (goal.success_distance, goal.max_steps) == (1.0, 120) and cfg.max_steps == 120
+    with pytest.raises(ValueError, match="valid keys: style, episodes, success_distance, max_steps"):
+        stage_config(cfg, OmegaConf.create({"style": "r2r", "episodes": 5, "radius": 3.0}))
+    with pytest.raises(ValueError, match="success_distance must be > 0 .* got -1.0, 120"):
+        stage_config(cfg, OmegaConf.create({"style": "r2r", "episodes": 5, "success_distance": -1.0}))
+
+
+def test_a_curriculum_goes_on_from_the_kept_round_with_each_stages_settings(tmp_path, monkeypatch):
+    """Goal episodes, then R2R-like ones at their own radius and step limit; with `keep: best` the
+    second stage starts from the first stage's best held-out round, not its last."""
+    import tools.train_zoo as tz
+
+    scores = iter([50.0, 40.0, 10.0, 20.0])  # stage 1 keeps round 0
+    radii, starts, ends, real_fit = [], [], [], tz.fit
+    monkeypatch.setattr(
+        tz, "evaluate", lambda model, workers, eps: radii.append(workers.spec) or {"success": next(scores), "spl": 0.0}
+    )
+
+    def fit(model, *args, **kwargs):
+        starts.append({k: v.clone() for k, v in model.state_dict().items()})
+        real_fit(model, *args, **kwargs)
+        ends.append({k: v.clone() for k, v in model.state_dict().items()})
+
+    monkeypatch.setattr(tz, "fit", fit)
+    r2r = {"style": "r2r", "episodes": 2, "success_distance": 3.0, "max_steps": 8}
+    cfg = _short_run_config(keep="best", stages=[{"style": "goal", "episodes": 2}, r2r])
+    report = tz.train(cfg, tmp_path)
+    assert [s["style"] for s in report["stages"]] == ["goal", "r2r"]
+    assert [s["kept_round"] for s in report["stages"]] == [0, 1]
+    assert [(s["success_distance"], s["max_steps"]) for s in radii] == [(1.0, 6)] * 2 + [(3.0, 8)] * 2
+    round0 = starts[1]  # stage 1's DAgger round starts from its behaviour-cloned (round 0) weights
+    assert any(not torch.equal(v, round0[k]) for k, v in ends[1].items())  # and changes them
+    assert all(torch.equal(v, round0[k]) for k, v in starts[2].items())  # stage 2 starts from round 0

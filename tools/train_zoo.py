@@ -3,6 +3,8 @@ MiniWorld benchmark, by behaviour cloning of the shortest-path expert and DAgger
 
     python tools/train_zoo.py                      # conf/train_zoo.yaml
     python tools/train_zoo.py stages='[{style: goal, episodes: 50}]' dagger_rounds=1 max_minutes=5
+    python tools/train_zoo.py 'stages=[{style: goal, episodes: 800}, {style: r2r, episodes: 300,
+        success_distance: 3.0, max_steps: 250}]'     # a stage's own success radius and step limit
 
 Every sample is one model call: the instruction, the call's memory frames and current frame, and as
 target the expert's next `chunk` actions written as StreamVLN's action symbols followed by
@@ -255,10 +257,22 @@ def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]],
     return model.llm.lm_head(hidden[scored]), y[scored]  # (T, V), (T,)
 
 
-def batch_loss(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]], views=None) -> torch.Tensor:
-    """Mean next-token loss on the target tokens (`target_logits`)."""
+def batch_loss(
+    model: StreamVLN, items: list[tuple[Rollout, int, list[int]]], views=None, stop_weight: float = 1.0
+) -> torch.Tensor:
+    """Weighted mean next-token loss on the target tokens (`target_logits`): the tokens of chunks that
+    end in STOP weigh `stop_weight`, the others 1 (1: the plain mean). STOP is one label in ~27 per
+    expert episode and rarer still in DAgger rollouts that wander, so runs can drift to never stopping."""
+    if not stop_weight > 0:
+        raise ValueError(f"stop_weight must be > 0, got {stop_weight}")
     logits, targets = target_logits(model, items, views)
-    return F.cross_entropy(logits.float(), targets)
+    loss = F.cross_entropy(logits.float(), targets, reduction="none")  # (T,)
+    if stop_weight == 1.0:
+        return loss.mean()
+    weights = torch.cat(
+        [torch.full((len(target_ids(model, c)),), stop_weight if 0 in c else 1.0) for _, _, c in items]
+    ).to(loss.device)  # (T,): the targets come item by item
+    return (weights * loss).sum() / weights.sum()
 
 
 def optimiser(model, cfg, steps: int):
@@ -283,7 +297,7 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
         del order[: cfg.batch_size]
         grid = (model.grid**2, model.num_history)
         views = [pruned_view(ro, t, model.window_size, *grid, cfg, rng) for ro, t, _ in batch]
-        loss = batch_loss(model, batch, views)
+        loss = batch_loss(model, batch, views, float(cfg.get("stop_weight", 1.0)))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -346,6 +360,27 @@ def evaluate(model: StreamVLN, workers: Workers, episodes) -> dict:
     return aggregate(workers.map(model, [("eval", e) for e in episodes]))
 
 
+STAGE_KEYS = ("style", "episodes", "success_distance", "max_steps")
+
+
+def stage_config(cfg: DictConfig, stage) -> DictConfig:
+    """The run's config for one curriculum stage: its own `success_distance` and `max_steps` (for the
+    rollouts and held-out checks) where the stage sets them, the run's otherwise."""
+    unknown = sorted(set(stage) - set(STAGE_KEYS))
+    if unknown or "style" not in stage or "episodes" not in stage:
+        raise ValueError(f"stages entry {dict(stage)}: needs style and episodes; valid keys: {', '.join(STAGE_KEYS)}")
+    scfg = copy.deepcopy(cfg)
+    for key in ("success_distance", "max_steps"):
+        if stage.get(key) is not None:
+            scfg[key] = stage[key]
+    if float(scfg.success_distance) <= 0 or int(scfg.max_steps) < 1:
+        raise ValueError(
+            f"stage {stage.style}: success_distance must be > 0 and max_steps >= 1, "
+            f"got {scfg.success_distance}, {scfg.max_steps}"
+        )
+    return scfg
+
+
 def train(cfg: DictConfig, out: Path) -> dict:
     """Run the curriculum; the checkpoint and `train.json` in `out` are rewritten after every held-out
     check, so an interrupted run keeps its last evaluated model."""
@@ -370,9 +405,9 @@ def train(cfg: DictConfig, out: Path) -> dict:
         model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed, vision=overrides("vision"), **backend)
     model.to(device)
     size = model.vision.config.image_size
-    env = MiniWorldVLN(image_size=size, success_distance=float(cfg.success_distance), max_steps=int(cfg.max_steps))
-    workers = Workers(int(cfg.get("workers", 1)), env, cfg, int(cfg.threads))
+    stage_cfgs = [stage_config(cfg, stage) for stage in cfg.stages]  # checked before any work
     logger, step = _logger(cfg, out), [0]
+    kept_state: dict = {}  # the weights last saved: a later stage starts from them
     report = {"stages": [], "config": OmegaConf.to_container(cfg)}
 
     def log(row: dict) -> None:
@@ -387,6 +422,8 @@ def train(cfg: DictConfig, out: Path) -> dict:
         save = cfg.get("keep", "last") == "last" or srs[-1] >= max(srs)
         if save:
             save_streamvln(model, out, tower=f"stprune/siglip-{cfg.preset}")
+            kept_state.clear()
+            kept_state.update({k: v.detach().clone() for k, v in model.state_dict().items()})
         kept = len(rounds) - 1 if save else report["stages"][index]["kept_round"]
         samples = sum(len(r.calls) for r in data)
         report["stages"][index:] = [{"style": style, "samples": samples, "eval": rounds, "kept_round": kept}]
@@ -399,7 +436,11 @@ def train(cfg: DictConfig, out: Path) -> dict:
         log({f"{style}/sr": srs[-1], f"{style}/spl": rounds[-1]["spl"]})
 
     try:
-        for index, stage in enumerate(cfg.stages):
+        for index, (stage, scfg) in enumerate(zip(cfg.stages, stage_cfgs)):
+            env = MiniWorldVLN(
+                image_size=size, success_distance=float(scfg.success_distance), max_steps=int(scfg.max_steps)
+            )
+            workers = Workers(int(cfg.get("workers", 1)), env, scfg, int(cfg.threads))
             episodes = load_miniworld("train", int(stage.episodes), stage.style)
             search = stage.style == "goal"
             data = workers.map(
@@ -432,6 +473,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
                 fit(model, data, steps, cfg, rng, log, deadline, optim)
                 rounds.append(evaluate(model, workers, held_out))
                 checkpoint(index, stage.style, rounds, data)
+            model.load_state_dict(kept_state)  # `keep: best`: the next stage goes on from the kept round
     finally:
         if logger is not None:
             logger.finish()
