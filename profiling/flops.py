@@ -20,6 +20,11 @@ from models import BACKENDS
 from pruners import FramePruner, LLMPruner, Pruner, TokenBatch, build_pruner
 
 
+def memory_frames(model: nn.Module) -> int:
+    """The memory frames of the profiled call: the model's `num_history` (NaVILA has none: StreamVLN's 8)."""
+    return getattr(model, "num_history", 8)
+
+
 def count_flops(fn: Callable[[], object]) -> int:
     """FLOPs of the matrix products, convolutions and attention `fn` runs."""
     with FlopCounterMode(display=False) as counter, torch.no_grad():
@@ -101,7 +106,7 @@ def step_flops(
     if isinstance(p, FramePruner):
         n = (vcfg.image_size // vcfg.patch_size) ** 2
         gen = torch.Generator().manual_seed(0)
-        t = getattr(model, "num_history", 8)  # NaVILA: StreamVLN's 8
+        t = memory_frames(model)
         batch = TokenBatch(
             torch.randn(1, n, vcfg.hidden_size, generator=gen),
             attention=torch.rand(1, n, generator=gen),

@@ -36,7 +36,7 @@ from eval.run import checkpoint_path, model_settings  # noqa: E402
 from models import BACKENDS  # noqa: E402
 from models.checkpoints import dtype_of  # noqa: E402
 from models.streamvln import history_indices  # noqa: E402
-from profiling.flops import step_flops  # noqa: E402
+from profiling.flops import memory_frames, step_flops  # noqa: E402
 from profiling.timers import measure  # noqa: E402
 from pruners import LLMPruner, TokenBatch, build_pruner  # noqa: E402
 
@@ -68,7 +68,7 @@ def encode_history(model, instruction: str, frames: list) -> tuple[list, dict, T
     for f in frames:
         model.frames.add(f)
     current = len(frames) - 1
-    memory = history_indices(current, getattr(model, "num_history", 8))
+    memory = history_indices(current, memory_frames(model))
     enc = model.frames.tokens(memory + [current])
     batch = TokenBatch(
         enc.features[-1:],

@@ -221,28 +221,31 @@ def test_a_pruned_training_view_scores_what_the_pruned_agent_computes():
     assert not torch.allclose(renumbered[0], logits[0], atol=1e-3)
 
 
-def test_a_batch_scores_each_call_as_it_scores_alone():
-    """Right padding without a mask: every call's loss in a batch equals its loss alone."""
+def _calls_alone(last: list[int]):
+    """The zoo preset, three calls of one random rollout with 0, 4 and 2 memory frames (the last one's
+    chunk `last`), each call's loss alone and its number of target tokens."""
     rng = np.random.default_rng(1)
     frames = rng.integers(0, 256, (12, 112, 112, 3), dtype=np.uint8)
     ro = Rollout("go to the red box and stop.", frames, [])
     m = StreamVLN.from_preset("zoo_miniworld", seed=2)
-    items = [(ro, 0, [2, 2, 2, 2]), (ro, 9, [1, 0]), (ro, 2, [3, 1, 1, 1])]  # 0, 4 and 2 memory frames
+    items = [(ro, 0, [2, 2, 2, 2]), (ro, 9, [1, 0]), (ro, 2, last)]
     with torch.no_grad():
-        alone = [batch_loss(m, [it]).item() for it in items]
-        tokens = [len(target_ids(m, it[2])) for it in items]
+        alone = np.array([batch_loss(m, [it]).item() for it in items], dtype=np.float64)
+    tokens = np.array([len(target_ids(m, it[2])) for it in items], dtype=np.float64)
+    return m, items, alone, tokens
+
+
+def test_a_batch_scores_each_call_as_it_scores_alone():
+    """Right padding without a mask: every call's loss in a batch equals its loss alone."""
+    m, items, alone, tokens = _calls_alone([3, 1, 1, 1])
+    with torch.no_grad():
         together = batch_loss(m, items).item()
     assert together == pytest.approx(np.dot(alone, tokens) / sum(tokens), rel=1e-5)
 
 
 def test_stop_weight_weighs_the_tokens_of_chunks_that_end_in_stop():
-    rng = np.random.default_rng(1)
-    ro = Rollout("go to the red box and stop.", rng.integers(0, 256, (12, 112, 112, 3), dtype=np.uint8), [])
-    m = StreamVLN.from_preset("zoo_miniworld", seed=2)
-    items = [(ro, 0, [2, 2, 2, 2]), (ro, 9, [1, 0]), (ro, 2, [0])]
+    m, items, alone, tokens = _calls_alone([0])
     with torch.no_grad():
-        alone = np.array([batch_loss(m, [it]).item() for it in items], dtype=np.float64)
-        tokens = np.array([len(target_ids(m, it[2])) for it in items], dtype=np.float64)
         weighted = batch_loss(m, items, stop_weight=3.0).item()
     w = tokens * np.array([1.0, 3.0, 3.0])
     assert weighted == pytest.approx(np.dot(alone, w) / w.sum(), rel=1e-5)
