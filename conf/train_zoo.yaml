@@ -11,6 +11,7 @@ stages:                    # curriculum, in order: episodes from the train split
   - {style: goal, episodes: 800}   # also set success_distance and max_steps (e.g. r2r: 3.0, 250)
 chunk: 4                   # expert actions per call (StreamVLN decodes 4)
 teacher_stop: 0.5          # the teacher stops this close to the goal (inside success_distance)
+dagger_stop: null          # in DAgger rollouts the teacher stops this close instead (null: teacher_stop)
 teacher_approach: field    # field: the distance field's way to the goal point all along (the shipped agent's);
                            # object: head for the goal object while it is in view (Teacher; tried: BENCHMARKS.md)
 max_steps: 120             # per training rollout and held-out check (the teacher needs ~26 on goal episodes;

@@ -356,6 +356,37 @@ def test_a_rollout_on_views_acts_on_the_goal_patches_and_restores_the_pruner():
     assert len(model.last_call["kept_current"]) == 6 and goal <= set(model.last_call["kept_current"])
 
 
+def test_dagger_rollouts_stop_within_dagger_stop_and_expert_rollouts_within_teacher_stop():
+    from eval.envs.miniworld import load_miniworld
+    from tools.train_zoo import rollout
+
+    env, _ = _goal_env()
+    episode = load_miniworld("train", 1, "goal")[0]
+    keys = {"max_steps": 80, "chunk": 4, "teacher_stop": 0.25, "prune_fraction": 0.0}
+    expert = rollout(env, episode, None, 1.0, np.random.default_rng(0), OmegaConf.create(keys), True)
+    expert_end = env.geodesic(env.position)
+    model = StreamVLN.from_preset("zoo_miniworld", seed=0)
+    cfg = OmegaConf.create({**keys, "dagger_stop": 0.75})
+    dagger = rollout(env, episode, model, 1.0, np.random.default_rng(0), cfg, True)  # beta 1: the teacher drives
+    dagger_end = env.geodesic(env.position)
+    n = len(dagger.calls)
+    assert expert.calls[-1][1] == [0] and dagger.calls[-1][1] == [0] and n < len(expert.calls)
+    assert [c[0] for _, c in dagger.calls[:-1]] == [c[0] for _, c in expert.calls[: n - 1]]
+    assert expert_end <= 0.25 < dagger_end <= 0.75
+
+
+def test_stop_distances_must_lie_inside_the_success_radius():
+    from tools.train_zoo import stage_config
+
+    cfg = OmegaConf.create({"success_distance": 1.0, "max_steps": 120, "teacher_stop": 0.5, "dagger_stop": None})
+    assert stage_config(cfg, OmegaConf.create({"style": "goal", "episodes": 5})).dagger_stop is None
+    for key, value in (("teacher_stop", 1.0), ("dagger_stop", 0.0), ("dagger_stop", 1.5)):
+        with pytest.raises(ValueError, match=rf"{key} must be in \(0, success_distance=1.0\), got {value}"):
+            stage_config(OmegaConf.merge(cfg, {key: value}), OmegaConf.create({"style": "goal", "episodes": 5}))
+    r2r = OmegaConf.create({"style": "r2r", "episodes": 5, "success_distance": 3.0})
+    assert stage_config(OmegaConf.merge(cfg, {"dagger_stop": 1.5}), r2r).dagger_stop == 1.5
+
+
 def test_the_sanity_check_gives_the_same_means_in_worker_processes(tmp_path):
     from tools.make_tiny_checkpoint import save_streamvln
     from tools.zoo_sanity import sanity

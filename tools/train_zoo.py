@@ -156,9 +156,14 @@ def rollout(env, episode, model: StreamVLN | None, beta: float, rng, cfg, search
     `cfg.prune_fraction` > 0 each frame's goal patches on the `grid x grid` patches are recorded too.
     With probability `cfg.rollout_views` (with a model) the agent acts on views at a ratio drawn from
     `cfg.prune_ratios` in every call (`OraclePruner`: the goal's patches, then random others), so the
-    teacher also labels the states that an agent seeing few tokens gets into."""
+    teacher also labels the states that an agent seeing few tokens gets into. With a model the
+    teacher stops within `cfg.dagger_stop` m where that is set (else `cfg.teacher_stop`): a stop
+    wider than the expert rollouts' labels STOP in every state of the agent's that is already well
+    inside the success radius, instead of a last step towards a goal point it cannot see."""
     obs = env.reset(episode)
-    teacher = Teacher(env, search, float(cfg.teacher_stop), str(cfg.get("teacher_approach", "field")))
+    stop = cfg.get("dagger_stop") if model is not None else None  # DAgger: STOP wherever within it
+    stop = float(cfg.teacher_stop if stop is None else stop)
+    teacher = Teacher(env, search, stop, str(cfg.get("teacher_approach", "field")))
     frames, calls = [obs], []
     share = float(cfg.get("rollout_views", 0))
     view = (
@@ -378,6 +383,11 @@ def stage_config(cfg: DictConfig, stage) -> DictConfig:
             f"stage {stage.style}: success_distance must be > 0 and max_steps >= 1, "
             f"got {scfg.success_distance}, {scfg.max_steps}"
         )
+    for key in ("teacher_stop", "dagger_stop"):
+        if scfg.get(key) is not None and not 0 < float(scfg[key]) < float(scfg.success_distance):
+            raise ValueError(
+                f"stage {stage.style}: {key} must be in (0, success_distance={scfg.success_distance}), got {scfg[key]}"
+            )
     return scfg
 
 
