@@ -480,25 +480,28 @@ def test_a_stage_sets_its_own_success_radius_and_step_limit():
         stage_config(cfg, OmegaConf.create({"style": "r2r", "episodes": 5, "success_distance": -1.0}))
 
 
-def test_a_curriculum_goes_on_from_the_kept_round_with_each_stages_settings(tmp_path, monkeypatch):
+@pytest.mark.parametrize("replay", [False, True])
+def test_a_curriculum_goes_on_from_the_kept_round_with_each_stages_settings(tmp_path, monkeypatch, replay):
     """Goal episodes, then R2R-like ones at their own radius and step limit; with `keep: best` the
-    second stage starts from the first stage's best held-out round, not its last."""
+    second stage starts from the first stage's best held-out round, not its last; with `replay` it
+    also trains on the first stage's rollouts."""
     import tools.train_zoo as tz
 
     scores = iter([50.0, 40.0, 10.0, 20.0])  # stage 1 keeps round 0
-    radii, starts, ends, real_fit = [], [], [], tz.fit
+    radii, starts, ends, datas, real_fit = [], [], [], [], tz.fit
     monkeypatch.setattr(
         tz, "evaluate", lambda model, workers, eps: radii.append(workers.spec) or {"success": next(scores), "spl": 0.0}
     )
 
     def fit(model, *args, **kwargs):
         starts.append({k: v.clone() for k, v in model.state_dict().items()})
+        datas.append(list(args[0]))
         real_fit(model, *args, **kwargs)
         ends.append({k: v.clone() for k, v in model.state_dict().items()})
 
     monkeypatch.setattr(tz, "fit", fit)
     r2r = {"style": "r2r", "episodes": 2, "success_distance": 3.0, "max_steps": 8}
-    cfg = _short_run_config(keep="best", stages=[{"style": "goal", "episodes": 2}, r2r])
+    cfg = _short_run_config(keep="best", replay=replay, stages=[{"style": "goal", "episodes": 2}, r2r])
     report = tz.train(cfg, tmp_path)
     assert [s["style"] for s in report["stages"]] == ["goal", "r2r"]
     assert [s["kept_round"] for s in report["stages"]] == [0, 1]
@@ -506,3 +509,6 @@ def test_a_curriculum_goes_on_from_the_kept_round_with_each_stages_settings(tmp_
     round0 = starts[1]  # stage 1's DAgger round starts from its behaviour-cloned (round 0) weights
     assert any(not torch.equal(v, round0[k]) for k, v in ends[1].items())  # and changes them
     assert all(torch.equal(v, round0[k]) for k, v in starts[2].items())  # stage 2 starts from round 0
+    goal_rollouts, stage2 = datas[1], datas[2]  # stage 1's expert + DAgger rollouts; stage 2's BC data
+    assert len(goal_rollouts) == 4 and len(stage2) == (6 if replay else 2)
+    assert all(a is b for a, b in zip(stage2, goal_rollouts)) == replay

@@ -418,6 +418,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
     stage_cfgs = [stage_config(cfg, stage) for stage in cfg.stages]  # checked before any work
     logger, step = _logger(cfg, out), [0]
     kept_state: dict = {}  # the weights last saved: a later stage starts from them
+    replayed: list[Rollout] = []  # the earlier stages' rollouts, which later stages train on too (`replay`)
     report = {"stages": [], "config": OmegaConf.to_container(cfg)}
 
     def log(row: dict) -> None:
@@ -453,7 +454,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
             workers = Workers(int(cfg.get("workers", 1)), env, scfg, int(cfg.threads))
             episodes = load_miniworld("train", int(stage.episodes), stage.style)
             search = stage.style == "goal"
-            data = workers.map(
+            data = replayed + workers.map(
                 None,
                 [
                     ("rollout", e, 1.0, rollout_seed(cfg.seed, index, 0, i), search, model.grid)
@@ -484,6 +485,8 @@ def train(cfg: DictConfig, out: Path) -> dict:
                 rounds.append(evaluate(model, workers, held_out))
                 checkpoint(index, stage.style, rounds, data)
             model.load_state_dict(kept_state)  # `keep: best`: the next stage goes on from the kept round
+            if cfg.get("replay", False):
+                replayed = data
     finally:
         if logger is not None:
             logger.finish()
