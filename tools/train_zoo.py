@@ -161,8 +161,8 @@ def rollout(env, episode, model: StreamVLN | None, beta: float, rng, cfg, search
     wider than the expert rollouts' labels STOP in every state of the agent's that is already well
     inside the success radius, instead of a last step towards a goal point it cannot see."""
     obs = env.reset(episode)
-    stop = cfg.get("dagger_stop") if model is not None else None  # DAgger: STOP wherever within it
-    stop = float(cfg.teacher_stop if stop is None else stop)
+    dagger_stop = None if model is None else cfg.get("dagger_stop")  # DAgger: STOP wherever within it
+    stop = float(cfg.teacher_stop if dagger_stop is None else dagger_stop)
     teacher = Teacher(env, search, stop, str(cfg.get("teacher_approach", "field")))
     frames, calls = [obs], []
     share = float(cfg.get("rollout_views", 0))
