@@ -8,7 +8,8 @@ init: null                 # a checkpoint folder to fine-tune (with the preset's
 seed: 0
 out: zoo/streamvln_zoo_miniworld
 stages:                    # curriculum, in order: episodes from the train split of each style; an entry may
-  - {style: goal, episodes: 800}   # also set success_distance and max_steps (e.g. r2r: 3.0, 250)
+  - {style: goal, episodes: 800}   # also set success_distance and max_steps (e.g. r2r: 3.0, 250), bc_epochs,
+                                   # dagger_rounds, dagger_episodes, dagger_steps (0 updates: rollouts only)
 replay: false              # true: a stage also trains on every earlier stage's rollouts (against forgetting)
 chunk: 4                   # expert actions per call (StreamVLN decodes 4)
 teacher_stop: 0.5          # the teacher stops this close to the goal (inside success_distance)

@@ -128,6 +128,13 @@ TOKENIZER_HELP = (
 )
 
 
+def stop_token_ids(tokenizer: PreTrainedTokenizerBase) -> list[int]:
+    """The ids of the tokens that begin a `STOP` (their text, less a leading space, is a prefix of it)."""
+    vocab = tokenizer.get_vocab()
+    texts = {i: tokenizer.convert_tokens_to_string([t]).lstrip(" ") for t, i in vocab.items()}
+    return sorted(i for i, t in texts.items() if t and "STOP".startswith(t))
+
+
 def parse_actions(text: str) -> list[int]:
     """Every `STOP|↑|←|→` match in order as VLN-CE action ids; no match -> `[0]` (STOP)."""
     return [ACTIONS[m] for m in _ACTION_RE.findall(text)] or [0]
@@ -180,6 +187,7 @@ class StreamVLN(nn.Module):
         prune_at: str = "pre_projector",
         keep_positions: bool = False,
         vision_window: int | None = None,
+        stop_bias: float = 0.0,
     ):
         super().__init__()
         if spatial_pool not in ("bilinear", "none"):
@@ -199,6 +207,7 @@ class StreamVLN(nn.Module):
         self.tokenizer.add_tokens([IMAGE_TOKEN, MEMORY_TOKEN], special_tokens=True)
         self.image_id, self.memory_id = tokenizer.convert_tokens_to_ids([IMAGE_TOKEN, MEMORY_TOKEN])
         self.end_id = tokenizer.convert_tokens_to_ids("<|im_end|>")
+        self.stop_bias, self._stop_ids = float(stop_bias), None  # `stop_bias`: added to the STOP-starting logits
         self.spatial_pool, self.num_history, self.window_size = spatial_pool, num_history, window
         self.max_new_tokens, self.kv_cache, self.keep_positions = max_new_tokens, kv_cache, bool(keep_positions)
         self.set_pruner(pruner or build_pruner("none"))
@@ -262,6 +271,7 @@ class StreamVLN(nn.Module):
         kwargs.setdefault("window", cfg.get("window", 32))
         kwargs.setdefault("keep_positions", cfg.get("keep_positions", False))
         kwargs.setdefault("vision_window", cfg.get("vision_window"))
+        kwargs.setdefault("stop_bias", cfg.get("stop_bias", 0.0))
         with torch.device("meta"):
             model = cls(vision, llm, tokenizer, pruner=pruner, **kwargs)
         dt = dtype_of(dtype)
@@ -430,8 +440,8 @@ class StreamVLN(nn.Module):
 
     def generate(self, new: Tensor, visual: Tensor, num_frames: int, offsets: Tensor | None = None) -> list[int]:
         """Greedy decoding after prefilling `new` `(1, L, H)` (visual tokens at `visual`, position
-        offsets `offsets`, see `embed_prompt`); keeps the window state. An in-LLM pruner prunes the
-        prefill's visual tokens."""
+        offsets `offsets`, see `embed_prompt`), `stop_bias` added to the logits of the tokens that
+        begin a STOP; keeps the window state. An in-LLM pruner prunes the prefill's visual tokens."""
         offsets = torch.arange(new.shape[1], device=new.device) if offsets is None else offsets
         win = self.win
         pruner = self.pruner if isinstance(self.pruner, LLMPruner) and self.pruning(self.grid**2) else None
@@ -447,6 +457,10 @@ class StreamVLN(nn.Module):
         self.last_logits = logits.float()  # next-token logits after this call's prefill
         out = []
         for _ in range(self.max_new_tokens):
+            if self.stop_bias:
+                logits = logits.clone()
+                self._stop_ids = self._stop_ids or stop_token_ids(self.tokenizer)
+                logits[..., self._stop_ids] += self.stop_bias
             token = logits.argmax(dim=-1)  # (1,)
             out.append(int(token))
             if out[-1] == self.end_id or len(out) == self.max_new_tokens:

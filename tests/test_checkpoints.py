@@ -104,3 +104,15 @@ def test_vision_window_is_saved_and_absent_means_global_attention(ckpt, tmp_path
     pixels = torch.rand(2, 3, 112, 112) * 2 - 1
     with torch.no_grad():
         assert torch.equal(model.vision.encode(pixels)[0], loaded.vision.encode(pixels)[0])
+
+
+def test_stop_bias_is_saved_absent_means_zero_and_the_caller_overrides_it(tmp_path):
+    model = StreamVLN.from_preset("tiny", seed=0, stop_bias=-0.5)
+    save_streamvln(model, tmp_path, tower="stprune/siglip-tiny")
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["stop_bias"] == -0.5
+    assert StreamVLN.from_pretrained(str(tmp_path), dtype="float32").stop_bias == -0.5
+    assert StreamVLN.from_pretrained(str(tmp_path), dtype="float32", stop_bias=1.0).stop_bias == 1.0
+    del config["stop_bias"]
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    assert StreamVLN.from_pretrained(str(tmp_path), dtype="float32").stop_bias == 0.0

@@ -6,7 +6,7 @@ import torch
 from transformers import SiglipVisionConfig
 
 from models import build_backend, list_backends
-from models.streamvln import chat, history_indices, parse_actions, user_turn
+from models.streamvln import chat, history_indices, parse_actions, stop_token_ids, user_turn
 from models.vision import SiglipTower, resize_frame
 from pruners import TokenBatch, build_pruner
 from pruners.vispruner import siglip_attention_scores
@@ -280,3 +280,32 @@ def test_received_attention_under_a_zero_window_is_uniform():
     with torch.no_grad():
         _, scores = _tower(0).encode(torch.rand(2, 3, 56, 56), attention=True)
     assert torch.allclose(scores, torch.full((2, 16), 1 / 16), atol=1e-6)
+
+
+def test_stop_token_ids_are_the_tokens_that_begin_a_stop():
+    tok = tiny().tokenizer
+    ref = [i for i in range(len(tok)) if tok.decode([i]).lstrip(" ") in ("S", "ST", "STO", "STOP")]
+    assert stop_token_ids(tok) == ref and len(ref) >= 2
+    assert tok.convert_tokens_to_ids("ST") in ref and tok.convert_tokens_to_ids("OP") not in ref
+
+
+@pytest.mark.parametrize("bias", [0.0, 0.7, 1e4, -1e4])
+def test_stop_bias_is_added_to_the_stop_logits_while_decoding(bias):
+    """The first decoded token is argmax(prefill logits + bias on the STOP-starting tokens); the
+    recorded prefill logits stay unbiased; +-1e4 forces / forbids a STOP start at every token."""
+    base, m = tiny(seed=2), tiny(seed=2, stop_bias=bias)
+    base.reset(INSTR)
+    m.reset(INSTR)
+    f = frames(1, seed=5)[0]
+    base.act(f)
+    action = m.act(f)
+    assert torch.equal(m.last_logits, base.last_logits)
+    shifted = base.last_logits.double().clone()
+    shifted[..., stop_token_ids(m.tokenizer)] += bias
+    assert m.last_call["output"].startswith(m.tokenizer.decode([int(shifted.argmax(-1))]))
+    if bias == 1e4:
+        assert action == 0 and m.last_call["output"].lstrip(" ").startswith("S")
+    if bias == -1e4:
+        assert "S" not in m.last_call["output"]  # every vocabulary token with an S begins a STOP
+    if bias == 0.0:
+        assert m.last_call["output"] == base.last_call["output"]

@@ -474,10 +474,22 @@ def test_a_stage_sets_its_own_success_radius_and_step_limit():
     goal = stage_config(cfg, OmegaConf.create({"style": "goal", "episodes": 5}))
     assert (r2r.success_distance, r2r.max_steps, r2r.lr) == (3.0, 250, 1e-3)
     assert (goal.success_distance, goal.max_steps) == (1.0, 120) and cfg.max_steps == 120
-    with pytest.raises(ValueError, match="valid keys: style, episodes, success_distance, max_steps"):
+    with pytest.raises(ValueError, match="valid keys: style, episodes, success_distance, max_steps, bc_epochs"):
         stage_config(cfg, OmegaConf.create({"style": "r2r", "episodes": 5, "radius": 3.0}))
     with pytest.raises(ValueError, match="success_distance must be > 0 .* got -1.0, 120"):
         stage_config(cfg, OmegaConf.create({"style": "r2r", "episodes": 5, "success_distance": -1.0}))
+
+
+def test_a_stage_sets_its_own_training_sizes():
+    from tools.train_zoo import stage_config
+
+    sizes = {"bc_epochs": 2, "dagger_rounds": 4, "dagger_episodes": 300, "dagger_steps": 1000}
+    cfg = OmegaConf.create({"success_distance": 1.0, "max_steps": 120, **sizes})
+    own = {"bc_epochs": 0.5, "dagger_rounds": 0, "dagger_episodes": 100, "dagger_steps": 500}
+    stage = stage_config(cfg, OmegaConf.create({"style": "r2r", "episodes": 5, **own}))
+    assert {k: stage[k] for k in sizes} == own and {k: cfg[k] for k in sizes} == sizes
+    with pytest.raises(ValueError, match="stage goal: dagger_rounds must be >= 0, got -1"):
+        stage_config(cfg, OmegaConf.create({"style": "goal", "episodes": 5, "dagger_rounds": -1}))
 
 
 @pytest.mark.parametrize("replay", [False, True])
@@ -512,3 +524,32 @@ def test_a_curriculum_goes_on_from_the_kept_round_with_each_stages_settings(tmp_
     goal_rollouts, stage2 = datas[1], datas[2]  # stage 1's expert + DAgger rollouts; stage 2's BC data
     assert len(goal_rollouts) == 4 and len(stage2) == (6 if replay else 2)
     assert all(a is b for a, b in zip(stage2, goal_rollouts)) == replay
+
+
+def test_a_stage_without_updates_only_collects_rollouts_for_the_next(tmp_path, monkeypatch):
+    """`bc_epochs: 0, dagger_rounds: 0`: the stage checks the model it was given and keeps it
+    unchanged; with `replay` the next stage trains on that stage's expert rollouts too."""
+    import tools.train_zoo as tz
+
+    scores, datas, real_fit = iter([30.0, 10.0, 20.0]), [], tz.fit
+    monkeypatch.setattr(tz, "evaluate", lambda model, workers, eps: {"success": next(scores), "spl": 0.0})
+
+    def fit(model, *args, **kwargs):
+        datas.append(list(args[0]))
+        real_fit(model, *args, **kwargs)
+
+    monkeypatch.setattr(tz, "fit", fit)
+    first = {"style": "goal", "episodes": 3, "bc_epochs": 0, "dagger_rounds": 0}
+    r2r = {"style": "r2r", "episodes": 2, "success_distance": 3.0, "max_steps": 8}
+    cfg = _short_run_config(keep="best", replay=True, stages=[first, r2r])
+    start = {
+        k: v.clone() for k, v in tz.StreamVLN.from_preset(cfg.preset, seed=cfg.seed, vision={}).state_dict().items()
+    }
+    report = tz.train(cfg, tmp_path)
+    goal, second = report["stages"]
+    assert (len(goal["eval"]), goal["kept_round"], goal["samples"]) == (1, 0, sum(len(r.calls) for r in datas[0][:3]))
+    assert len(datas) == 2 and len(datas[0]) == 5  # stage 2: BC on 3 goal + 2 r2r expert rollouts, then a round
+    assert [r.instruction for r in datas[0][:3]] == [e.instruction for e in tz.load_miniworld("train", 3, "goal")]
+    assert second["kept_round"] == 1 and len(second["eval"]) == 2
+    saved = tz.StreamVLN.from_pretrained(str(tmp_path), dtype="float32").state_dict()
+    assert any(not torch.equal(saved[k], v) for k, v in start.items())

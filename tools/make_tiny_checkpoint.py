@@ -32,7 +32,8 @@ def write_streamvln(folder: str | Path, preset: str = "tiny", seed: int = 0, max
 def save_streamvln(model: StreamVLN, folder: str | Path, tower: str, max_shard_bytes: int = 2**30) -> None:
     """Write `model` (its weights, config and the offline tokenizer) in the released StreamVLN layout;
     `window` (steps per window, 32 when absent, as released), `keep_positions` (false when absent)
-    and `vision_window` (null when absent: global attention) are this project's fields."""
+    `vision_window` (null when absent: global attention) and `stop_bias` (the decoding's STOP logit bias,
+    0 when absent) are this project's fields."""
     folder = Path(folder)
     llm, vision = model.llm.config, model.vision.config
     config = {
@@ -57,6 +58,7 @@ def save_streamvln(model: StreamVLN, folder: str | Path, tower: str, max_shard_b
         "window": model.window_size,
         "keep_positions": model.keep_positions,
         "vision_window": model.vision.window,
+        "stop_bias": model.stop_bias,
         "tokenizer_model_max_length": 32768,
         "tokenizer_padding_side": "right",
         "use_mm_proj": True,

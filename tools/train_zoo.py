@@ -365,19 +365,24 @@ def evaluate(model: StreamVLN, workers: Workers, episodes) -> dict:
     return aggregate(workers.map(model, [("eval", e) for e in episodes]))
 
 
-STAGE_KEYS = ("style", "episodes", "success_distance", "max_steps")
+STAGE_SETTINGS = ("success_distance", "max_steps", "bc_epochs", "dagger_rounds", "dagger_episodes", "dagger_steps")
+STAGE_KEYS = ("style", "episodes", *STAGE_SETTINGS)
 
 
 def stage_config(cfg: DictConfig, stage) -> DictConfig:
-    """The run's config for one curriculum stage: its own `success_distance` and `max_steps` (for the
-    rollouts and held-out checks) where the stage sets them, the run's otherwise."""
+    """The run's config for one curriculum stage: its own `STAGE_SETTINGS` (radius and step limit of its
+    rollouts and held-out checks, its behaviour cloning and DAgger sizes) where it sets them, the run's
+    otherwise."""
     unknown = sorted(set(stage) - set(STAGE_KEYS))
     if unknown or "style" not in stage or "episodes" not in stage:
         raise ValueError(f"stages entry {dict(stage)}: needs style and episodes; valid keys: {', '.join(STAGE_KEYS)}")
     scfg = copy.deepcopy(cfg)
-    for key in ("success_distance", "max_steps"):
+    for key in STAGE_SETTINGS:
         if stage.get(key) is not None:
             scfg[key] = stage[key]
+    for key in ("bc_epochs", "dagger_rounds", "dagger_episodes", "dagger_steps"):
+        if scfg.get(key) is not None and float(scfg[key]) < 0:
+            raise ValueError(f"stage {stage.style}: {key} must be >= 0, got {scfg[key]}")
     if float(scfg.success_distance) <= 0 or int(scfg.max_steps) < 1:
         raise ValueError(
             f"stage {stage.style}: success_distance must be > 0 and max_steps >= 1, "
@@ -461,10 +466,11 @@ def train(cfg: DictConfig, out: Path) -> dict:
                     for i, e in enumerate(episodes)
                 ],
             )
-            bc_steps = math.ceil(float(cfg.bc_epochs) * sum(len(r.calls) for r in data) / int(cfg.batch_size))
-            rounds_steps = [int(cfg.dagger_steps)] * int(cfg.dagger_rounds)
-            optim = optimiser(model, cfg, bc_steps + sum(rounds_steps))  # one schedule for the stage
-            fit(model, data, bc_steps, cfg, rng, log, deadline, optim)
+            bc_steps = math.ceil(float(scfg.bc_epochs) * sum(len(r.calls) for r in data) / int(cfg.batch_size))
+            rounds_steps = [int(scfg.dagger_steps)] * int(scfg.dagger_rounds)
+            if bc_steps + sum(rounds_steps):  # a stage without updates only collects its rollouts (for `replay`)
+                optim = optimiser(model, cfg, bc_steps + sum(rounds_steps))  # one schedule for the stage
+                fit(model, data, bc_steps, cfg, rng, log, deadline, optim)
             skip = int(cfg.get("eval_skip", 0))  # held-out episodes kept apart for the reported evaluations
             held_out = load_miniworld("val_unseen", skip + int(cfg.eval_episodes), stage.style)[skip:]
             rounds = [evaluate(model, workers, held_out)]  # round 0: behaviour cloning
@@ -474,7 +480,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
                 if time.time() + collect_s > deadline:
                     break
                 begun = time.time()
-                picks = np.sort(rng.choice(len(episodes), min(len(episodes), int(cfg.dagger_episodes)), replace=False))
+                picks = np.sort(rng.choice(len(episodes), min(len(episodes), int(scfg.dagger_episodes)), replace=False))
                 tasks = [
                     ("rollout", episodes[i], cfg.beta, rollout_seed(cfg.seed, index, r, i), search, model.grid)
                     for i in picks

@@ -8,5 +8,6 @@ spatial_pool: null    # bilinear | none | null: the checkpoint's (mm_spatial_poo
 prune_at: pre_projector
 vision_window: null   # int: tower attention within that many patch rows/columns | null: the checkpoint's (global)
 keep_positions: null  # true: pruned tokens keep their unpruned positions | null: the checkpoint's or preset's own
+stop_bias: null       # added to the logits of the tokens that begin a STOP while decoding | null: the checkpoint's (0)
 kv_cache: true
 max_new_tokens: 16
