@@ -221,13 +221,15 @@ class StreamVLN(nn.Module):
     ) -> "StreamVLN":
         """Random-init model of a named size (`tiny`, `small`, `full`, `zoo_miniworld`), seeded; a
         preset's own backend settings (e.g. the zoo's window) come before `kwargs`, its tower shape
-        before `vision` (e.g. `{"num_hidden_layers": 1}`)."""
+        and input size before `vision` (e.g. `{"num_hidden_layers": 1, "image_size": 168}`)."""
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
         spec = PRESETS[preset]
         tokenizer = build_tiny_tokenizer()
-        size = spec.get("image_size", 384)
         tower = {**spec["vision"], **(vision or {})}
+        size = tower.pop("image_size", spec.get("image_size", 384))
+        if not (isinstance(size, int) and size >= 14 and size % 14 == 0):
+            raise ValueError(f"vision image_size must be a positive multiple of the patch size 14, got {size!r}")
         vision = SiglipVisionConfig(image_size=size, patch_size=14, vision_use_head=False, **tower)
         kwargs = {**spec.get("model", {}), **kwargs}
         llm_kw = dict(vocab_size=len(tokenizer) + 2, max_position_embeddings=32768, rope_theta=1e6, rms_norm_eps=1e-6)

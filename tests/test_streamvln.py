@@ -309,3 +309,18 @@ def test_stop_bias_is_added_to_the_stop_logits_while_decoding(bias):
         assert "S" not in m.last_call["output"]  # every vocabulary token with an S begins a STOP
     if bias == 0.0:
         assert m.last_call["output"] == base.last_call["output"]
+
+
+def test_a_preset_takes_its_input_size_from_vision():
+    from models.streamvln import StreamVLN
+
+    m = StreamVLN.from_preset("zoo_miniworld", vision={"num_hidden_layers": 1, "image_size": 168}, num_history=2)
+    assert (m.grid, m.num_history, m.vision.config.image_size, m.frames.image_size) == (12, 2, 168, 168)
+    m.reset("go to the red box and stop.")
+    m.act(frames(1)[0])
+    assert m.last_call["prompt_tokens"] > 144  # the current frame's 12 x 12 patches
+    for bad in (100, 0, "168"):
+        with pytest.raises(
+            ValueError, match=f"image_size must be a positive multiple of the patch size 14, got {bad!r}"
+        ):
+            StreamVLN.from_preset("zoo_miniworld", vision={"image_size": bad})
