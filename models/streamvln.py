@@ -228,8 +228,8 @@ class StreamVLN(nn.Module):
         tokenizer = build_tiny_tokenizer()
         tower = {**spec["vision"], **(vision or {})}
         size = tower.pop("image_size", spec.get("image_size", 384))
-        if not (isinstance(size, int) and size >= 14 and size % 14 == 0):
-            raise ValueError(f"vision image_size must be a positive multiple of the patch size 14, got {size!r}")
+        if not (isinstance(size, int) and size >= 14):  # (size // 14)^2 patches, as SigLIP's 384 px -> 27 x 27
+            raise ValueError(f"vision image_size must be an int >= the patch size 14, got {size!r}")
         vision = SiglipVisionConfig(image_size=size, patch_size=14, vision_use_head=False, **tower)
         kwargs = {**spec.get("model", {}), **kwargs}
         llm_kw = dict(vocab_size=len(tokenizer) + 2, max_position_embeddings=32768, rope_theta=1e6, rms_norm_eps=1e-6)

@@ -319,8 +319,6 @@ def test_a_preset_takes_its_input_size_from_vision():
     m.reset("go to the red box and stop.")
     m.act(frames(1)[0])
     assert m.last_call["prompt_tokens"] > 144  # the current frame's 12 x 12 patches
-    for bad in (100, 0, "168"):
-        with pytest.raises(
-            ValueError, match=f"image_size must be a positive multiple of the patch size 14, got {bad!r}"
-        ):
+    for bad in (13, 0, "168"):
+        with pytest.raises(ValueError, match=f"image_size must be an int >= the patch size 14, got {bad!r}"):
             StreamVLN.from_preset("zoo_miniworld", vision={"image_size": bad})
