@@ -365,7 +365,8 @@ def evaluate(model: StreamVLN, workers: Workers, episodes) -> dict:
     return aggregate(workers.map(model, [("eval", e) for e in episodes]))
 
 
-STAGE_SETTINGS = ("success_distance", "max_steps", "bc_epochs", "dagger_rounds", "dagger_episodes", "dagger_steps")
+TRAINING_SIZES = ("bc_epochs", "dagger_rounds", "dagger_episodes", "dagger_steps")
+STAGE_SETTINGS = ("success_distance", "max_steps", *TRAINING_SIZES)
 STAGE_KEYS = ("style", "episodes", *STAGE_SETTINGS)
 
 
@@ -380,7 +381,7 @@ def stage_config(cfg: DictConfig, stage) -> DictConfig:
     for key in STAGE_SETTINGS:
         if stage.get(key) is not None:
             scfg[key] = stage[key]
-    for key in ("bc_epochs", "dagger_rounds", "dagger_episodes", "dagger_steps"):
+    for key in TRAINING_SIZES:
         if scfg.get(key) is not None and float(scfg[key]) < 0:
             raise ValueError(f"stage {stage.style}: {key} must be >= 0, got {scfg[key]}")
     if float(scfg.success_distance) <= 0 or int(scfg.max_steps) < 1:
