@@ -1,9 +1,12 @@
 # python tools/train_zoo.py  (the model-zoo agent; see tools/train_zoo.py)
 preset: zoo_miniworld
-vision:                    # tower shape over the preset's (null: the preset's; +vision.<key>=... adds others)
-  num_hidden_layers: null
+# The defaults train the shipped agent (zoo/streamvln_zoo_miniworld/README.md): 85 min on 2 CPU cores.
+vision:                    # tower shape and input size over the preset's (null: the preset's; +vision.<key>=... adds others)
+  num_hidden_layers: 1     # the preset's 2; 1 keeps the tokens local
+  image_size: 168          # input size: image_size // 14 patches a side (168: 12 x 12; the preset's 112: 8 x 8)
 model:                     # backend settings over the preset's (null: the preset's)
-  vision_window: null      # int: tower attention within that many patch rows / columns (local tokens)
+  vision_window: 0         # int: tower attention within that many patch rows / columns (0: each patch alone)
+  num_history: 2           # memory frames a call (the preset's 4)
 init: null                 # a checkpoint folder to fine-tune (with the preset's backend settings); null: random init
 seed: 0
 out: zoo/streamvln_zoo_miniworld
@@ -24,10 +27,9 @@ dagger_rounds: 4
 dagger_episodes: 300
 dagger_steps: 1000         # updates per DAgger round, on the union of all rollouts so far
 beta: 0.3                  # expert's share of executed actions in DAgger rollouts
-prune_fraction: 0.0        # share of training calls that see only some patches per frame (at their unpruned
-prune_ratios: [0.7, 0.8, 0.9]  # positions): the goal object's patches, then random ones, at one of these ratios
-                           # (0.5 was tried: BENCHMARKS.md, model-zoo section; 0 reproduces the shipped agent)
-rollout_views: 0.0         # share of DAgger rollouts in which the agent acts on such views in every call (so the
+prune_fraction: 0.5        # share of training calls that see only some patches per frame (at their unpruned
+prune_ratios: [0.8, 0.9]   # positions): the goal object's patches, then random ones, at one of these ratios
+rollout_views: 0.3         # share of DAgger rollouts in which the agent acts on such views in every call (so the
                            # teacher labels the states an agent seeing few tokens reaches)
 stop_weight: 1.0           # loss weight of the target tokens of chunks that end in STOP (1: the shipped agent's)
 batch_size: 32
@@ -39,7 +41,7 @@ keep: best                 # best: save the best held-out round's weights (ties:
 threads: 2                 # torch threads of the training process
 workers: 2                 # processes for rollouts and held-out checks (one thread each); 1: in this process
 device: cpu                # training device (rollout workers always run on the CPU)
-max_minutes: 90
+max_minutes: 85            # wall-clock budget: updates stop at it; no DAgger round starts that could not collect in time
 tracker: wandb             # wandb (offline) | none
 
 hydra:
