@@ -53,14 +53,28 @@ def test_figure_a_and_b_sizes(tmp_path):
     assert len(rows) == len(SPL) and figures.reference_value(rows) == 50.0
     a = figures.figure_a(rows, tmp_path / "out", dpi=40)
     assert [p.name for p in a] == ["fig1a_spl_vs_ratio.png", "fig1a_spl_vs_ratio.pdf"]
-    assert png_size(a[0]) == (200, 144) and a[1].stat().st_size > 0
+    assert png_size(a[0]) == (264, 144) and a[1].stat().st_size > 0
     eff = figures.read_efficiency(tmp_path / "efficiency.csv")
     assert eff["ours"] == {"fps": 5.0, "latency_ms": 200.0}
     b = figures.figure_b(rows, eff, tmp_path / "out", ratio=0.9, dpi=40)
     assert png_size(b[0]) == (200, 144) and b[1].name == "fig1b_fps_vs_spl.pdf"
     figures.main([str(table), "--efficiency", str(tmp_path / "efficiency.csv"), "--dpi", "30"])
-    assert png_size(tmp_path / "fig1a_spl_vs_ratio.png") == (150, 108)
+    assert png_size(tmp_path / "fig1a_spl_vs_ratio.png") == (198, 108)
     assert png_size(tmp_path / "fig1b_fps_vs_spl.png") == (150, 108)
+
+
+def test_bubble_labels_go_where_they_overlap_no_bubble_and_no_other_label():
+    fig = figures.Figure(figsize=figures.FIGSIZE, dpi=40, layout="constrained")
+    ax = fig.subplots()
+    ax.set_xlim(0, 10)
+    ax.set_ylim(0, 10)
+    bubbles = [(5.0, 5.0, 10.0, "first"), (5.0, 5.0, 10.0, "second"), (5.2, 5.0, 10.0, "third"), (1.0, 1.0, 5.0, "x")]
+    boxes = figures.label_bubbles(fig, ax, bubbles)
+    centre = ax.transData.transform((5.0, 5.0))
+    assert boxes[0].y0 > centre[1] and boxes[1].y1 < centre[1]  # above, then below: the same spot
+    assert boxes[2].x0 > centre[0]  # above and below are taken: to the right
+    assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1 :])
+    assert boxes[3].y0 > ax.transData.transform((1.0, 1.0))[1]  # a free bubble: above
 
 
 def test_figure_input_errors(tmp_path):

@@ -21,7 +21,9 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.transforms import Bbox  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -30,6 +32,7 @@ from collect import METRICS, REFERENCE, USABLE, display_name, method_order  # no
 TABLE_COLUMNS = ("dataset", "method", "ratio", "keep", "metric", "value", "status")
 EFFICIENCY_COLUMNS = ("method", "fps", "latency_ms")
 FIGSIZE, DPI = (5.0, 3.6), 150
+FIGSIZE_A = (6.6, 3.6)  # figure 1(a): the plot plus its legend on the right, outside the data
 
 
 def _read_csv(path: str | Path, columns: tuple[str, ...], what: str) -> list[dict]:
@@ -96,7 +99,7 @@ def _save(fig: Figure, out: Path, stem: str) -> list[Path]:
 
 def figure_a(rows: list[dict], out: str | Path, metric: str = "SPL", dpi: int = DPI) -> list[Path]:
     """Figure 1(a): `metric` against the pruning ratio per method; unpruned as a dashed line."""
-    fig = Figure(figsize=FIGSIZE, dpi=dpi, layout="constrained")
+    fig = Figure(figsize=FIGSIZE_A, dpi=dpi, layout="constrained")
     ax = fig.subplots()
     methods = sorted({r["method"] for r in rows if r["method"] != REFERENCE}, key=method_order)
     ratios = sorted({r["ratio"] for r in rows if r["method"] != REFERENCE})
@@ -111,7 +114,7 @@ def figure_a(rows: list[dict], out: str | Path, metric: str = "SPL", dpi: int = 
     ax.set_xlabel("Pruning ratio")
     ax.set_ylabel(f"{metric} (m)" if metric == "NE" else f"{metric} (%)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
+    fig.legend(loc="outside right upper", fontsize="small")
     return _save(fig, Path(out), f"fig1a_{metric.lower()}_vs_ratio")
 
 
@@ -157,11 +160,12 @@ def figure_b(
     largest = max([v for v in reduction.values() if v > 0], default=1.0)
     fig = Figure(figsize=FIGSIZE, dpi=dpi, layout="constrained")
     ax = fig.subplots()
+    bubbles = []
     for i, m in enumerate(methods):
         x, y, red = efficiency[m]["fps"], value[m], reduction[m]
         size = 80 + 1200 * max(red, 0.0) / largest
         ax.scatter([x], [y], s=size, alpha=0.5, color=f"C{i}", edgecolors="black", linewidths=0.5)
-        ax.annotate(f"{display_name(m)}\n{-red:+.1f} ms", (x, y), ha="center", va="center", fontsize="x-small")
+        bubbles.append((x, y, size**0.5 / 2, f"{display_name(m)} {-red:+.1f} ms"))
     ref = reference_value(rows)
     if ref is not None:
         ax.scatter([efficiency[REFERENCE]["fps"]], [ref], marker="x", color="grey", label=display_name(REFERENCE))
@@ -171,7 +175,43 @@ def figure_b(
     ax.set_ylabel(f"{metric} (m)" if metric == "NE" else f"{metric} (%)")
     ax.set_title(f"ratio {ratio:g}; bubble: latency reduction vs unpruned ({base:.1f} ms)", fontsize="small")
     ax.grid(alpha=0.3)
+    label_bubbles(fig, ax, bubbles)
     return _save(fig, Path(out), f"fig1b_fps_vs_{metric.lower()}")
+
+
+SIDES = ((0, 1, "center", "bottom"), (0, -1, "center", "top"), (1, 0, "left", "center"), (-1, 0, "right", "center"))
+
+
+def label_bubbles(fig: Figure, ax, bubbles: list[tuple[float, float, float, str]]) -> list[Bbox]:
+    """Write each bubble's label `(x, y, radius in points, text)` just above, below, right or left of it: the
+    first side whose label overlaps no bubble and no earlier label (above when none is free). Returns the
+    labels' display boxes, in order."""
+    FigureCanvasAgg(fig).draw()  # settles the layout, so that data -> display positions hold
+    renderer = fig.canvas.get_renderer()
+    scale = fig.dpi / 72  # points -> pixels
+    taken = []
+    for x, y, radius, _ in bubbles:
+        cx, cy = ax.transData.transform((x, y))
+        taken.append(
+            Bbox.from_extents(cx - radius * scale, cy - radius * scale, cx + radius * scale, cy + radius * scale)
+        )
+    labels = []
+    for x, y, radius, text in bubbles:
+        gap = radius + 2
+        notes = [
+            ax.annotate(
+                text, (x, y), xytext=(dx * gap, dy * gap), textcoords="offset points", ha=ha, va=va, fontsize="x-small"
+            )
+            for dx, dy, ha, va in SIDES
+        ]
+        boxes = [n.get_window_extent(renderer) for n in notes]
+        pick = next((k for k, b in enumerate(boxes) if not any(b.overlaps(t) for t in taken)), 0)
+        for k, note in enumerate(notes):
+            if k != pick:
+                note.remove()
+        taken.append(boxes[pick])
+        labels.append(boxes[pick])
+    return labels
 
 
 def main(argv: list[str] | None = None) -> None:
