@@ -195,7 +195,6 @@ def label_bubbles(fig: Figure, ax, bubbles: list[tuple[float, float, float, str]
         taken.append(
             Bbox.from_extents(cx - radius * scale, cy - radius * scale, cx + radius * scale, cy + radius * scale)
         )
-    labels = []
     for x, y, radius, text in bubbles:
         gap = radius + 2
         notes = [
@@ -210,8 +209,7 @@ def label_bubbles(fig: Figure, ax, bubbles: list[tuple[float, float, float, str]
             if k != pick:
                 note.remove()
         taken.append(boxes[pick])
-        labels.append(boxes[pick])
-    return labels
+    return taken[len(bubbles) :]  # the labels' boxes, after the bubbles'
 
 
 def main(argv: list[str] | None = None) -> None:
