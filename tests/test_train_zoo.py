@@ -9,7 +9,8 @@ from omegaconf import OmegaConf
 
 from models.streamvln import StreamVLN, parse_actions
 from pruners import build_pruner
-from tools.train_zoo import Rollout, Teacher, batch_loss, fit, pruned_view, target_ids, target_logits
+from tools import train_zoo
+from tools.train_zoo import Rollout, Teacher, batch_loss, fit, groups, pruned_view, target_ids, target_logits
 from tools.zoo_sanity import goal_first
 
 
@@ -241,6 +242,29 @@ def test_a_batch_scores_each_call_as_it_scores_alone():
     with torch.no_grad():
         together = batch_loss(m, items).item()
     assert together == pytest.approx(np.dot(alone, tokens) / sum(tokens), rel=1e-5)
+
+
+def test_lm_passes_group_similar_lengths_longest_first():
+    seqs = [torch.zeros(n, 2) for n in (100, 50, 480, 500, 260, 90)]
+    assert groups(seqs) == [[3, 2, 4], [0, 5, 1]]
+    assert groups(seqs + [torch.zeros(24, 2)]) == [[3, 2, 4], [0, 5, 1], [6]]
+    assert groups(seqs[:1]) == [[0]]
+
+
+def test_a_batch_of_pruned_and_whole_calls_gives_each_calls_logits_in_item_order(monkeypatch):
+    """Calls in several LM passes (whole frames and pruned views differ in length) come back item by
+    item, each as it scores alone."""
+    m, items, _, _ = _calls_alone([3, 1, 1, 1])
+    rng = np.random.default_rng(5)
+    views = [None, None, [rng.permutation(64)[:6] for _ in range(3)]]
+    passes = []
+    monkeypatch.setattr(train_zoo, "groups", lambda seqs: passes.append(groups(seqs)) or passes[-1])
+    with torch.no_grad():
+        logits, targets = target_logits(m, items, views)
+        alone = [target_logits(m, [it], [v]) for it, v in zip(items, views)]
+    assert passes[0] == [[1], [0, 2]]  # 4 memory frames whole; none whole and 2 pruned
+    torch.testing.assert_close(logits, torch.cat([a[0] for a in alone]), rtol=1e-4, atol=1e-5)
+    assert targets.tolist() == torch.cat([a[1] for a in alone]).tolist()
 
 
 def test_stop_weight_weighs_the_tokens_of_chunks_that_end_in_stop():

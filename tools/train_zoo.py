@@ -250,6 +250,31 @@ def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]],
         seqs.append(torch.cat([prompt[0], emb(target[:-1])]))
         labels.append(torch.cat([torch.full((prompt.shape[1] - 1,), -100, device=model.device), target]))
         positions.append(torch.cat([offsets, offsets[-1] + torch.arange(1, target.numel(), device=model.device)]))
+    passes = groups(seqs)
+    logits = [
+        _scored_logits(model, [seqs[i] for i in g], [labels[i] for i in g], [positions[i] for i in g]) for g in passes
+    ]
+    order = [i for g in passes for i in g]
+    counts = [int((labels[i] != -100).sum()) for i in order]
+    parts = dict(zip(order, torch.cat(logits).split(counts)))  # each item's target logits
+    by_item = [parts[i] for i in range(len(items))]
+    return torch.cat(by_item), torch.cat([lab[lab != -100] for lab in labels])  # (T, V), (T,): item by item
+
+
+def groups(seqs: list[torch.Tensor]) -> list[list[int]]:
+    """The batch's items in LM passes of similar lengths: longest first, a new pass whenever an item
+    is under half the pass's longest (pruned calls are a fraction of an unpruned one's length)."""
+    order = sorted(range(len(seqs)), key=lambda i: -seqs[i].shape[0])
+    out: list[list[int]] = []
+    for i in order:
+        if not out or 2 * seqs[i].shape[0] < seqs[out[-1][0]].shape[0]:
+            out.append([])
+        out[-1].append(i)
+    return out
+
+
+def _scored_logits(model: StreamVLN, seqs, labels, positions) -> torch.Tensor:
+    """One LM pass over right-padded sequences: the logits `(T, V)` at their target positions."""
     length = max(s.shape[0] for s in seqs)
     x = torch.stack([F.pad(s, (0, 0, 0, length - s.shape[0])) for s in seqs])  # (B, L, H), right-padded
     y = torch.stack([F.pad(lab, (0, length - lab.shape[0]), value=-100) for lab in labels])
@@ -258,8 +283,7 @@ def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]],
     )
     # causal attention never looks right, so right padding needs no mask (and SDPA keeps its fused kernel)
     hidden = model.llm.model(inputs_embeds=x, position_ids=pos).last_hidden_state  # (B, L, H)
-    scored = y != -100  # the head runs on the target positions only
-    return model.llm.lm_head(hidden[scored]), y[scored]  # (T, V), (T,)
+    return model.llm.lm_head(hidden[y != -100])  # (T, V): the head runs on the target positions only
 
 
 def batch_loss(
