@@ -249,6 +249,9 @@ def test_lm_passes_group_similar_lengths_longest_first():
     assert groups(seqs) == [[3, 2, 4], [0, 5, 1]]
     assert groups(seqs + [torch.zeros(24, 2)]) == [[3, 2, 4], [0, 5, 1], [6]]
     assert groups(seqs[:1]) == [[0]]
+    assert groups(seqs, split=float("inf")) == [[3, 2, 4, 0, 5, 1]]
+    with pytest.raises(ValueError, match=r"split must be >= 1 \(inf: one pass\), got 0.5"):
+        groups(seqs, split=0.5)
 
 
 def test_a_batch_of_pruned_and_whole_calls_gives_each_calls_logits_in_item_order(monkeypatch):
@@ -258,7 +261,7 @@ def test_a_batch_of_pruned_and_whole_calls_gives_each_calls_logits_in_item_order
     rng = np.random.default_rng(5)
     views = [None, None, [rng.permutation(64)[:6] for _ in range(3)]]
     passes = []
-    monkeypatch.setattr(train_zoo, "groups", lambda seqs: passes.append(groups(seqs)) or passes[-1])
+    monkeypatch.setattr(train_zoo, "groups", lambda *a: passes.append(groups(*a)) or passes[-1])
     with torch.no_grad():
         logits, targets = target_logits(m, items, views)
         alone = [target_logits(m, [it], [v]) for it, v in zip(items, views)]

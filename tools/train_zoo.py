@@ -222,11 +222,11 @@ def pruned_view(ro: Rollout, t: int, window: int, n: int, history: int, cfg, rng
     return [goal_first(ro.goal_change[i], k, rng.random(n)) for i in frames]
 
 
-def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]], views=None):
+def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]], views=None, split: float = 2.0):
     """Teacher-forced logits `(T, V)` at the target positions of a batch of calls (memory + current
     frame) and the target ids `(T,)`; `views` (one per item, see `pruned_view`) keeps only those
     patches of a call's frames, at their unpruned positions when the model has `keep_positions`
-    (as a pruned call at inference)."""
+    (as a pruned call at inference). The LM runs in passes of similar lengths (`groups`, `split`)."""
     frame_lists = [(memory_frames(t, model.num_history, model.window_size), t) for _, t, _ in items]
     pixels = to_pixels([ro.frames[i] for (ro, _, _), (hist, t) in zip(items, frame_lists) for i in [*hist, t]])
     feats, _ = model.vision.encode(pixels.to(model.device))  # (F, N, Dv)
@@ -250,7 +250,7 @@ def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]],
         seqs.append(torch.cat([prompt[0], emb(target[:-1])]))
         labels.append(torch.cat([torch.full((prompt.shape[1] - 1,), -100, device=model.device), target]))
         positions.append(torch.cat([offsets, offsets[-1] + torch.arange(1, target.numel(), device=model.device)]))
-    passes = groups(seqs)
+    passes = groups(seqs, split)
     logits = [
         _scored_logits(model, [seqs[i] for i in g], [labels[i] for i in g], [positions[i] for i in g]) for g in passes
     ]
@@ -261,13 +261,16 @@ def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]],
     return torch.cat(by_item), torch.cat([lab[lab != -100] for lab in labels])  # (T, V), (T,): item by item
 
 
-def groups(seqs: list[torch.Tensor]) -> list[list[int]]:
+def groups(seqs: list[torch.Tensor], split: float = 2.0) -> list[list[int]]:
     """The batch's items in LM passes of similar lengths: longest first, a new pass whenever an item
-    is under half the pass's longest (pruned calls are a fraction of an unpruned one's length)."""
+    is under 1 / `split` of the pass's longest (pruned calls are a fraction of an unpruned one's
+    length; padding them to it would cost ~2x the LM time; inf: one pass)."""
+    if not split >= 1:
+        raise ValueError(f"split must be >= 1 (inf: one pass), got {split}")
     order = sorted(range(len(seqs)), key=lambda i: -seqs[i].shape[0])
     out: list[list[int]] = []
     for i in order:
-        if not out or 2 * seqs[i].shape[0] < seqs[out[-1][0]].shape[0]:
+        if not out or split * seqs[i].shape[0] < seqs[out[-1][0]].shape[0]:
             out.append([])
         out[-1].append(i)
     return out
@@ -287,14 +290,18 @@ def _scored_logits(model: StreamVLN, seqs, labels, positions) -> torch.Tensor:
 
 
 def batch_loss(
-    model: StreamVLN, items: list[tuple[Rollout, int, list[int]]], views=None, stop_weight: float = 1.0
+    model: StreamVLN,
+    items: list[tuple[Rollout, int, list[int]]],
+    views=None,
+    stop_weight: float = 1.0,
+    split: float = 2.0,
 ) -> torch.Tensor:
     """Weighted mean next-token loss on the target tokens (`target_logits`): the tokens of chunks that
     end in STOP weigh `stop_weight`, the others 1 (1: the plain mean). STOP is one label in ~27 per
     expert episode and rarer still in DAgger rollouts that wander, so runs can drift to never stopping."""
     if not stop_weight > 0:
         raise ValueError(f"stop_weight must be > 0, got {stop_weight}")
-    logits, targets = target_logits(model, items, views)
+    logits, targets = target_logits(model, items, views, split)
     loss = F.cross_entropy(logits.float(), targets, reduction="none")  # (T,)
     if stop_weight == 1.0:
         return loss.mean()

@@ -1,0 +1,25 @@
+"""The training-update benchmark: both LM pass settings compute the same loss; the table's ratios."""
+
+import pytest
+
+from profiling.bench_train import ONE_PASS, table
+
+
+def test_table_gives_each_settings_ratio_to_one_pass():
+    stats = {"grouped (split 2)": {"seconds": 0.5, "loss": 1.25}, ONE_PASS: {"seconds": 1.0, "loss": 1.25}}
+    assert table(stats).splitlines()[2:] == [
+        "| grouped (split 2) | 0.500 | 0.50x | 1.2500 |",
+        "| one pass (split inf) | 1.000 | 1.00x | 1.2500 |",
+    ]
+
+
+def test_both_settings_train_on_the_same_batches_to_the_same_loss():
+    from profiling.bench_train import run
+
+    try:
+        stats = run(episodes=1, updates=2, image_size=56)
+    except Exception as err:  # no EGL / miniworld on this machine
+        pytest.skip(f"MiniWorld cannot render here: {err}")
+    grouped, one = stats.values()
+    assert grouped["loss"] == pytest.approx(one["loss"], rel=1e-4)
+    assert grouped["loss"] > 0 and grouped["seconds"] > 0 and one["seconds"] > 0
