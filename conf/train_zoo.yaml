@@ -33,6 +33,8 @@ rollout_views: 0.3         # share of DAgger rollouts in which the agent acts on
                            # teacher labels the states an agent seeing few tokens reaches)
 stop_weight: 1.0           # loss weight of the target tokens of chunks that end in STOP (1: the shipped agent's)
 batch_size: 32
+lm_split: .inf             # LM passes per batch: a new pass for calls under 1/lm_split of its longest (2: ~1.35x faster
+                           # updates, same losses up to float rounding); .inf: one padded pass, the shipped agent's arithmetic
 lr: 2.0e-3
 weight_decay: 0.01
 eval_episodes: 50

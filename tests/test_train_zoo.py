@@ -246,10 +246,10 @@ def test_a_batch_scores_each_call_as_it_scores_alone():
 
 def test_lm_passes_group_similar_lengths_longest_first():
     seqs = [torch.zeros(n, 2) for n in (100, 50, 480, 500, 260, 90)]
-    assert groups(seqs) == [[3, 2, 4], [0, 5, 1]]
-    assert groups(seqs + [torch.zeros(24, 2)]) == [[3, 2, 4], [0, 5, 1], [6]]
+    assert groups(seqs) == [[2, 3, 4], [0, 1, 5]]  # by length, each pass in batch order
+    assert groups(seqs + [torch.zeros(24, 2)]) == [[2, 3, 4], [0, 1, 5], [6]]
     assert groups(seqs[:1]) == [[0]]
-    assert groups(seqs, split=float("inf")) == [[3, 2, 4, 0, 5, 1]]
+    assert groups(seqs, split=float("inf")) == [[0, 1, 2, 3, 4, 5]]
     with pytest.raises(ValueError, match=r"split must be >= 1 \(inf: one pass\), got 0.5"):
         groups(seqs, split=0.5)
 

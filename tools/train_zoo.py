@@ -264,16 +264,17 @@ def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]],
 def groups(seqs: list[torch.Tensor], split: float = 2.0) -> list[list[int]]:
     """The batch's items in LM passes of similar lengths: longest first, a new pass whenever an item
     is under 1 / `split` of the pass's longest (pruned calls are a fraction of an unpruned one's
-    length; padding them to it would cost ~2x the LM time; inf: one pass)."""
+    length; padding them to it costs ~1.35x the update time; inf: one pass). Each pass lists its
+    items in batch order (so `inf` computes exactly what one padded batch does)."""
     if not split >= 1:
         raise ValueError(f"split must be >= 1 (inf: one pass), got {split}")
     order = sorted(range(len(seqs)), key=lambda i: -seqs[i].shape[0])
     out: list[list[int]] = []
     for i in order:
-        if not out or split * seqs[i].shape[0] < seqs[out[-1][0]].shape[0]:
+        if not out or split * seqs[i].shape[0] < seqs[out[-1][0]].shape[0]:  # out[-1][0]: the pass's longest
             out.append([])
         out[-1].append(i)
-    return out
+    return [sorted(g) for g in out]
 
 
 def _scored_logits(model: StreamVLN, seqs, labels, positions) -> torch.Tensor:
@@ -333,7 +334,7 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
         del order[: cfg.batch_size]
         grid = (model.grid**2, model.num_history)
         views = [pruned_view(ro, t, model.window_size, *grid, cfg, rng) for ro, t, _ in batch]
-        loss = batch_loss(model, batch, views, float(cfg.get("stop_weight", 1.0)))
+        loss = batch_loss(model, batch, views, float(cfg.get("stop_weight", 1.0)), float(cfg.get("lm_split", "inf")))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
