@@ -1,6 +1,6 @@
 """Seconds per training update of the zoo trainer (`tools/train_zoo.fit`'s loss, backward, AdamW step)
-with the LM in passes of similar lengths (`split` 2, the trainer's) against one padded pass (`inf`),
-side by side on the same batches of expert goal rollouts, with `conf/train_zoo.yaml`'s model.
+with the LM in passes of similar lengths (`split` 2: `lm_split=2`) against one padded pass (`inf`, the
+trainer's default), side by side on the same batches of expert goal rollouts, with `conf/train_zoo.yaml`'s model.
 
     python profiling/bench_train.py --episodes 8 --updates 10
 
@@ -25,7 +25,7 @@ if __package__ in (None, ""):
 
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
 from models.streamvln import StreamVLN  # noqa: E402
-from tools.train_zoo import batch_loss, optimiser, pruned_view, rollout  # noqa: E402
+from tools.train_zoo import batch_loss, optimiser, overrides, pruned_view, rollout  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ONE_PASS = "one pass (split inf)"
@@ -36,10 +36,8 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
     """Per setting: mean seconds per update and mean loss over `updates` batches (after one warm-up);
     `image_size` over the recipe's (tests)."""
     cfg = OmegaConf.load(ROOT / "conf" / "train_zoo.yaml")
-    backend = {k: v for k, v in cfg.model.items() if v is not None}
-    vision = {k: v for k, v in cfg.vision.items() if v is not None}
-    vision.update({} if image_size is None else {"image_size": image_size})
-    model = StreamVLN.from_preset(cfg.preset, seed=seed, vision=vision, **backend)
+    vision = {**overrides(cfg, "vision"), **({} if image_size is None else {"image_size": image_size})}
+    model = StreamVLN.from_preset(cfg.preset, seed=seed, vision=vision, **overrides(cfg, "model"))
     env = MiniWorldVLN(image_size=model.vision.config.image_size, success_distance=1.0, max_steps=int(cfg.max_steps))
     data = [
         rollout(env, e, None, 1.0, np.random.default_rng(i), cfg, True, model.grid)

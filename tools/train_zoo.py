@@ -429,6 +429,11 @@ def stage_config(cfg: DictConfig, stage) -> DictConfig:
     return scfg
 
 
+def overrides(cfg: DictConfig, key: str) -> dict:
+    """The non-null entries of the config dict `key` (`vision`, `model`: settings over the preset's)."""
+    return {k: v for k, v in OmegaConf.to_container(cfg.get(key) or OmegaConf.create({})).items() if v is not None}
+
+
 def train(cfg: DictConfig, out: Path) -> dict:
     """Run the curriculum; the checkpoint and `train.json` in `out` are rewritten after every held-out
     check, so an interrupted run keeps its last evaluated model."""
@@ -441,16 +446,13 @@ def train(cfg: DictConfig, out: Path) -> dict:
     deadline = start + 60 * float(cfg.max_minutes)
     device = str(cfg.get("device", "cpu"))
 
-    def overrides(key: str) -> dict:  # the non-null entries of a config dict (over the preset's)
-        return {k: v for k, v in OmegaConf.to_container(cfg.get(key) or OmegaConf.create({})).items() if v is not None}
-
-    backend = overrides("model")
+    backend = overrides(cfg, "model")
     if cfg.get("init"):  # fine-tune a checkpoint, with the preset's backend settings
         model = StreamVLN.from_pretrained(
             str(cfg.init), dtype="float32", **{**PRESETS[cfg.preset].get("model", {}), **backend}
         )
     else:
-        model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed, vision=overrides("vision"), **backend)
+        model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed, vision=overrides(cfg, "vision"), **backend)
     model.to(device)
     size = model.vision.config.image_size
     stage_cfgs = [stage_config(cfg, stage) for stage in cfg.stages]  # checked before any work
