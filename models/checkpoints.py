@@ -1,14 +1,31 @@
 """Reading released checkpoint folders offline: config.json, (sharded) safetensors, key remapping
-with strict missing / unexpected key reports."""
+with strict missing / unexpected key reports; seeded random initialisation of the presets."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
+
+
+@contextmanager
+def seeded(seed: int) -> Iterator[None]:
+    """Seed torch and draw weights inside the block with one intra-op thread (the caller's count is
+    restored after): with two threads, the second thread's chunk of SigLIP's truncated-normal
+    patch-embedding draw came out ~1e-5 off in some processes (BENCHMARKS.md, session 14), so only
+    the seed decides a preset's weights."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(seed)
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def read_config(folder: str | Path) -> dict:

@@ -26,7 +26,15 @@ from transformers import DynamicCache, LlamaConfig, LlamaForCausalLM, PreTrained
 
 from pruners import LLMPruner, Pruner, TokenBatch, build_pruner
 
-from .checkpoints import dtype_of, fill_unused_norms, load_strict, materialize_buffers, read_config, read_safetensors
+from .checkpoints import (
+    dtype_of,
+    fill_unused_norms,
+    load_strict,
+    materialize_buffers,
+    read_config,
+    read_safetensors,
+    seeded,
+)
 from .frames import FrameCache
 from .llm import LayerwiseLM, check_llm_pruner
 from .tokenizer import build_tiny_tokenizer
@@ -186,8 +194,8 @@ class NaVILA(nn.Module):
             },
             tie_word_embeddings=False,
         )
-        torch.manual_seed(seed)
-        return cls(vision, llm, tokenizer, pruner=pruner, **kwargs).eval()
+        with seeded(seed):
+            return cls(vision, llm, tokenizer, pruner=pruner, **kwargs).eval()
 
     @classmethod
     def from_pretrained(

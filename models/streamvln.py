@@ -41,6 +41,7 @@ from .checkpoints import (
     read_config,
     read_safetensors,
     remap,
+    seeded,
 )
 from .frames import FrameCache
 from .llm import LayerwiseLM, check_llm_pruner
@@ -234,8 +235,8 @@ class StreamVLN(nn.Module):
         kwargs = {**spec.get("model", {}), **kwargs}
         llm_kw = dict(vocab_size=len(tokenizer) + 2, max_position_embeddings=32768, rope_theta=1e6, rms_norm_eps=1e-6)
         llm = Qwen2Config(**{**llm_kw, **spec["llm"]}, tie_word_embeddings=False)
-        torch.manual_seed(seed)
-        return cls(vision, llm, tokenizer, pruner=pruner, **kwargs).eval()
+        with seeded(seed):
+            return cls(vision, llm, tokenizer, pruner=pruner, **kwargs).eval()
 
     @classmethod
     def from_pretrained(

@@ -12,6 +12,7 @@ from safetensors.torch import load_file, save_file
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 from make_tiny_checkpoint import save_streamvln, write_streamvln  # noqa: E402
 
+from models.checkpoints import seeded  # noqa: E402
 from models.streamvln import StreamVLN  # noqa: E402
 
 
@@ -116,3 +117,35 @@ def test_stop_bias_is_saved_absent_means_zero_and_the_caller_overrides_it(tmp_pa
     del config["stop_bias"]
     (tmp_path / "config.json").write_text(json.dumps(config))
     assert StreamVLN.from_pretrained(str(tmp_path), dtype="float32").stop_bias == 0.0
+
+
+def test_seeded_draws_with_one_thread_and_restores_the_callers_count():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with seeded(3):
+            assert torch.get_num_threads() == 1
+            drawn = torch.empty(5000).uniform_()
+        assert torch.get_num_threads() == 2
+        torch.manual_seed(3)
+        assert torch.equal(drawn, torch.empty(5000).uniform_())
+        with pytest.raises(RuntimeError, match="inside"), seeded(0):
+            raise RuntimeError("inside")
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_preset_weights_do_not_depend_on_the_callers_threads():
+    before = torch.get_num_threads()
+    try:
+        weights = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            model = StreamVLN.from_preset("zoo_miniworld", seed=0, vision={"num_hidden_layers": 1, "image_size": 168})
+            weights.append(model.state_dict())
+            assert torch.get_num_threads() == threads
+    finally:
+        torch.set_num_threads(before)
+    assert weights[0].keys() == weights[1].keys()
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
