@@ -246,10 +246,10 @@ def test_a_batch_scores_each_call_as_it_scores_alone():
 
 def test_lm_passes_group_similar_lengths_longest_first():
     seqs = [torch.zeros(n, 2) for n in (100, 50, 480, 500, 260, 90)]
-    assert groups(seqs) == [[2, 3, 4], [0, 1, 5]]  # by length, each pass in batch order
-    assert groups(seqs + [torch.zeros(24, 2)]) == [[2, 3, 4], [0, 1, 5], [6]]
-    assert groups(seqs[:1]) == [[0]]
-    assert groups(seqs, split=float("inf")) == [[0, 1, 2, 3, 4, 5]]
+    assert groups(seqs, 2.0) == [[2, 3, 4], [0, 1, 5]]  # by length, each pass in batch order
+    assert groups(seqs + [torch.zeros(24, 2)], 2.0) == [[2, 3, 4], [0, 1, 5], [6]]
+    assert groups(seqs[:1], 2.0) == [[0]]
+    assert groups(seqs) == groups(seqs, split=float("inf")) == [[0, 1, 2, 3, 4, 5]]  # the default: one pass
     with pytest.raises(ValueError, match=r"split must be >= 1 \(inf: one pass\), got 0.5"):
         groups(seqs, split=0.5)
 
@@ -263,7 +263,7 @@ def test_a_batch_of_pruned_and_whole_calls_gives_each_calls_logits_in_item_order
     passes = []
     monkeypatch.setattr(train_zoo, "groups", lambda *a: passes.append(groups(*a)) or passes[-1])
     with torch.no_grad():
-        logits, targets = target_logits(m, items, views)
+        logits, targets = target_logits(m, items, views, split=2.0)
         alone = [target_logits(m, [it], [v]) for it, v in zip(items, views)]
     assert passes[0] == [[1], [0, 2]]  # 4 memory frames whole; none whole and 2 pruned
     torch.testing.assert_close(logits, torch.cat([a[0] for a in alone]), rtol=1e-4, atol=1e-5)

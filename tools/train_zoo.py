@@ -222,7 +222,7 @@ def pruned_view(ro: Rollout, t: int, window: int, n: int, history: int, cfg, rng
     return [goal_first(ro.goal_change[i], k, rng.random(n)) for i in frames]
 
 
-def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]], views=None, split: float = 2.0):
+def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]], views=None, split: float = math.inf):
     """Teacher-forced logits `(T, V)` at the target positions of a batch of calls (memory + current
     frame) and the target ids `(T,)`; `views` (one per item, see `pruned_view`) keeps only those
     patches of a call's frames, at their unpruned positions when the model has `keep_positions`
@@ -261,7 +261,7 @@ def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]],
     return torch.cat(by_item), torch.cat([lab[lab != -100] for lab in labels])  # (T, V), (T,): item by item
 
 
-def groups(seqs: list[torch.Tensor], split: float = 2.0) -> list[list[int]]:
+def groups(seqs: list[torch.Tensor], split: float = math.inf) -> list[list[int]]:
     """The batch's items in LM passes of similar lengths: longest first, a new pass whenever an item
     is under 1 / `split` of the pass's longest (pruned calls are a fraction of an unpruned one's
     length; padding them to it costs ~1.35x the update time; inf: one pass). Each pass lists its
@@ -295,7 +295,7 @@ def batch_loss(
     items: list[tuple[Rollout, int, list[int]]],
     views=None,
     stop_weight: float = 1.0,
-    split: float = 2.0,
+    split: float = math.inf,
 ) -> torch.Tensor:
     """Weighted mean next-token loss on the target tokens (`target_logits`): the tokens of chunks that
     end in STOP weigh `stop_weight`, the others 1 (1: the plain mean). STOP is one label in ~27 per
@@ -334,7 +334,7 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
         del order[: cfg.batch_size]
         grid = (model.grid**2, model.num_history)
         views = [pruned_view(ro, t, model.window_size, *grid, cfg, rng) for ro, t, _ in batch]
-        loss = batch_loss(model, batch, views, float(cfg.get("stop_weight", 1.0)), float(cfg.get("lm_split", "inf")))
+        loss = batch_loss(model, batch, views, float(cfg.get("stop_weight", 1.0)), float(cfg.get("lm_split", math.inf)))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
