@@ -4,6 +4,10 @@ preset: zoo_miniworld
 vision:                    # tower shape and input size over the preset's (null: the preset's; +vision.<key>=... adds others)
   num_hidden_layers: 1     # the preset's 2; 1 keeps the tokens local
   image_size: 168          # input size: image_size // 14 patches a side (168: 12 x 12; the preset's 112: 8 x 8)
+llm:                       # LM shape over the preset's (null: the preset's 128 wide, 256 MLP, 3 layers;
+  hidden_size: null        # +llm.<key>=... adds other Qwen2Config fields, e.g. num_attention_heads)
+  intermediate_size: null
+  num_hidden_layers: null
 model:                     # backend settings over the preset's (null: the preset's)
   vision_window: 0         # int: tower attention within that many patch rows / columns (0: each patch alone)
   num_history: 2           # memory frames a call (the preset's 4)

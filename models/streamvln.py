@@ -218,11 +218,18 @@ class StreamVLN(nn.Module):
 
     @classmethod
     def from_preset(
-        cls, preset: str = "tiny", seed: int = 0, pruner: Pruner | None = None, vision: dict | None = None, **kwargs
+        cls,
+        preset: str = "tiny",
+        seed: int = 0,
+        pruner: Pruner | None = None,
+        vision: dict | None = None,
+        llm: dict | None = None,
+        **kwargs,
     ) -> "StreamVLN":
         """Random-init model of a named size (`tiny`, `small`, `full`, `zoo_miniworld`), seeded; a
         preset's own backend settings (e.g. the zoo's window) come before `kwargs`, its tower shape
-        and input size before `vision` (e.g. `{"num_hidden_layers": 1, "image_size": 168}`)."""
+        and input size before `vision` (e.g. `{"num_hidden_layers": 1, "image_size": 168}`), its LM
+        shape before `llm` (e.g. `{"hidden_size": 192, "num_hidden_layers": 4}`)."""
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
         spec = PRESETS[preset]
@@ -234,7 +241,7 @@ class StreamVLN(nn.Module):
         vision = SiglipVisionConfig(image_size=size, patch_size=14, vision_use_head=False, **tower)
         kwargs = {**spec.get("model", {}), **kwargs}
         llm_kw = dict(vocab_size=len(tokenizer) + 2, max_position_embeddings=32768, rope_theta=1e6, rms_norm_eps=1e-6)
-        llm = Qwen2Config(**{**llm_kw, **spec["llm"]}, tie_word_embeddings=False)
+        llm = Qwen2Config(**{**llm_kw, **spec["llm"], **(llm or {})}, tie_word_embeddings=False)
         with seeded(seed):
             return cls(vision, llm, tokenizer, pruner=pruner, **kwargs).eval()
 

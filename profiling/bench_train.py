@@ -37,7 +37,9 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
     `image_size` over the recipe's (tests)."""
     cfg = OmegaConf.load(ROOT / "conf" / "train_zoo.yaml")
     vision = {**overrides(cfg, "vision"), **({} if image_size is None else {"image_size": image_size})}
-    model = StreamVLN.from_preset(cfg.preset, seed=seed, vision=vision, **overrides(cfg, "model"))
+    model = StreamVLN.from_preset(
+        cfg.preset, seed=seed, vision=vision, llm=overrides(cfg, "llm"), **overrides(cfg, "model")
+    )
     env = MiniWorldVLN(image_size=model.vision.config.image_size, success_distance=1.0, max_steps=int(cfg.max_steps))
     data = [
         rollout(env, e, None, 1.0, np.random.default_rng(i), cfg, True, model.grid)

@@ -149,3 +149,15 @@ def test_preset_weights_do_not_depend_on_the_callers_threads():
         torch.set_num_threads(before)
     assert weights[0].keys() == weights[1].keys()
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+def test_a_preset_lm_shape_from_llm_is_saved_and_loaded(tmp_path):
+    model = StreamVLN.from_preset("zoo_miniworld", seed=0, llm={"hidden_size": 192, "num_hidden_layers": 4})
+    cfg = model.llm.config
+    assert (cfg.hidden_size, cfg.num_hidden_layers, cfg.intermediate_size, cfg.num_attention_heads) == (192, 4, 256, 4)
+    assert model.mm_projector[2].out_features == 192
+    save_streamvln(model, tmp_path, tower="stprune/siglip-zoo_miniworld")
+    loaded = StreamVLN.from_pretrained(str(tmp_path), dtype="float32")
+    assert (loaded.llm.config.hidden_size, len(loaded.llm.model.layers)) == (192, 4)
+    state, back = model.state_dict(), loaded.state_dict()
+    assert state.keys() == back.keys() and all(torch.equal(state[k], back[k]) for k in state)

@@ -452,7 +452,8 @@ def train(cfg: DictConfig, out: Path) -> dict:
             str(cfg.init), dtype="float32", **{**PRESETS[cfg.preset].get("model", {}), **backend}
         )
     else:
-        model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed, vision=overrides(cfg, "vision"), **backend)
+        shapes = {"vision": overrides(cfg, "vision"), "llm": overrides(cfg, "llm")}
+        model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed, **shapes, **backend)
     model.to(device)
     size = model.vision.config.image_size
     stage_cfgs = [stage_config(cfg, stage) for stage in cfg.stages]  # checked before any work
