@@ -24,8 +24,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
-from models.streamvln import StreamVLN  # noqa: E402
-from tools.train_zoo import batch_loss, optimiser, overrides, pruned_view, rollout  # noqa: E402
+from tools.train_zoo import batch_loss, optimiser, pruned_view, recipe_model, rollout  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ONE_PASS = "one pass (split inf)"
@@ -36,10 +35,7 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
     """Per setting: mean seconds per update and mean loss over `updates` batches (after one warm-up);
     `image_size` over the recipe's (tests)."""
     cfg = OmegaConf.load(ROOT / "conf" / "train_zoo.yaml")
-    vision = {**overrides(cfg, "vision"), **({} if image_size is None else {"image_size": image_size})}
-    model = StreamVLN.from_preset(
-        cfg.preset, seed=seed, vision=vision, llm=overrides(cfg, "llm"), **overrides(cfg, "model")
-    )
+    model = recipe_model(cfg, seed, None if image_size is None else {"image_size": image_size})
     env = MiniWorldVLN(image_size=model.vision.config.image_size, success_distance=1.0, max_steps=int(cfg.max_steps))
     data = [
         rollout(env, e, None, 1.0, np.random.default_rng(i), cfg, True, model.grid)

@@ -434,6 +434,13 @@ def overrides(cfg: DictConfig, key: str) -> dict:
     return {k: v for k, v in OmegaConf.to_container(cfg.get(key) or OmegaConf.create({})).items() if v is not None}
 
 
+def recipe_model(cfg: DictConfig, seed: int, vision: dict | None = None) -> StreamVLN:
+    """A fresh model of the recipe: the preset with the config's `vision`, `llm` and `model` settings
+    (and `vision` entries over those)."""
+    shapes = {"vision": {**overrides(cfg, "vision"), **(vision or {})}, "llm": overrides(cfg, "llm")}
+    return StreamVLN.from_preset(cfg.preset, seed=seed, **shapes, **overrides(cfg, "model"))
+
+
 def train(cfg: DictConfig, out: Path) -> dict:
     """Run the curriculum; the checkpoint and `train.json` in `out` are rewritten after every held-out
     check, so an interrupted run keeps its last evaluated model."""
@@ -452,8 +459,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
             str(cfg.init), dtype="float32", **{**PRESETS[cfg.preset].get("model", {}), **backend}
         )
     else:
-        shapes = {"vision": overrides(cfg, "vision"), "llm": overrides(cfg, "llm")}
-        model = StreamVLN.from_preset(cfg.preset, seed=cfg.seed, **shapes, **backend)
+        model = recipe_model(cfg, cfg.seed)
     model.to(device)
     size = model.vision.config.image_size
     stage_cfgs = [stage_config(cfg, stage) for stage in cfg.stages]  # checked before any work
