@@ -430,7 +430,7 @@ def stage_config(cfg: DictConfig, stage) -> DictConfig:
 
 
 def overrides(cfg: DictConfig, key: str) -> dict:
-    """The non-null entries of the config dict `key` (`vision`, `model`: settings over the preset's)."""
+    """The non-null entries of the config dict `key` (`vision`, `llm`, `model`: settings over the preset's)."""
     return {k: v for k, v in OmegaConf.to_container(cfg.get(key) or OmegaConf.create({})).items() if v is not None}
 
 
