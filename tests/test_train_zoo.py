@@ -492,6 +492,25 @@ def test_goal_removed_takes_out_the_goal_landmark_even_when_another_object_is_ne
     assert remover.landmark() is not lm and remover.landmark() == goal_landmark(env)
 
 
+@pytest.mark.parametrize("kind", ["key", "medkit"])  # a coloured object and a mesh one
+def test_goal_removed_renders_the_frame_without_the_goal_object(kind):
+    from eval.envs.miniworld import load_miniworld
+    from tools.zoo_sanity import GoalRemoved, goal_landmark, patch_change
+
+    env, _ = _goal_env()
+    for episode in load_miniworld("val_unseen", 30, "goal"):
+        env.reset(episode)
+        if goal_landmark(env).kind == kind:
+            break
+    lm, agent = goal_landmark(env), env.world.agent
+    away = (env.goal - [lm.x, 0.0, lm.z]) / np.linalg.norm(env.goal - [lm.x, 0.0, lm.z])  # towards its goal point
+    agent.pos = np.array([lm.x, 0.0, lm.z]) + 2.0 * away  # 2 m from the object, facing it
+    agent.dir = np.arctan2(away[2], -away[0])  # MiniWorld: dir_vec = (cos d, 0, -sin d) = -away
+    change = patch_change(env.observe(), GoalRemoved(env)(), 4)
+    assert goal_landmark(env).kind == kind and change.sum() > 0
+    assert change[:8].sum() == 0  # the object stands on the floor: the upper half of the frame is unchanged
+
+
 def test_a_stage_sets_its_own_success_radius_and_step_limit():
     from tools.train_zoo import stage_config
 

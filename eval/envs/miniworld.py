@@ -69,7 +69,9 @@ def _world_class():
                 if lm.kind in COLOURED:
                     ent = {"box": entity.Box, "ball": entity.Ball, "key": entity.Key}[lm.kind](color=lm.color)
                 else:
-                    ent = entity.MeshEnt(mesh_name=lm.kind, height=size)
+                    # not static: MiniWorld bakes static entities into a display list at reset, so a frame
+                    # rendered without the object (zoo_sanity.GoalRemoved) would still show it
+                    ent = entity.MeshEnt(mesh_name=lm.kind, height=size, static=False)
                 self.place_entity(ent, pos=np.array([lm.x, 0.0, lm.z]), dir=lm.dir)
             if self.owner.signs:
                 for pos, facing, text in room_signs(house):
