@@ -11,6 +11,9 @@ llm:                       # LM shape over the preset's (null: the preset's 128 
 model:                     # backend settings over the preset's (null: the preset's)
   vision_window: 0         # int: tower attention within that many patch rows / columns (0: each patch alone)
   num_history: 2           # memory frames a call (the preset's 4)
+env:                       # MiniWorldVLN settings over its defaults (null: the env's)
+  camera_height: null      # m (the env's 1.5)
+  hfov: null               # degrees, square frames (the env's 60)
 init: null                 # a checkpoint folder to fine-tune (with the preset's backend settings); null: random init
 seed: 0
 out: zoo/streamvln_zoo_miniworld

@@ -91,6 +91,26 @@ def test_one_world_serves_every_house_and_renders_as_a_fresh_one():
     assert np.array_equal(env.reset(episodes[3]), fresh) and not np.array_equal(fresh, first)
 
 
+def test_the_camera_is_set_on_every_episode_and_checked():
+    from eval.envs.miniworld import MiniWorldVLN
+
+    episodes = load_miniworld("val_unseen", 4)  # two houses
+    try:
+        usual = MiniWorldVLN(image_size=32).reset(episodes[0])
+    except Exception as err:  # no EGL / miniworld on this machine
+        pytest.skip(f"MiniWorld cannot render here: {err}")
+    env = MiniWorldVLN(image_size=32, camera_height=1.25, hfov=79)
+    low = env.reset(episodes[0])
+    env.reset(episodes[3])  # another house: MiniWorld makes a new agent
+    agent = env.world.agent
+    assert (agent.cam_height, agent.cam_fov_y) == (1.25, 79.0) and not np.array_equal(low, usual)
+    assert np.array_equal(env.reset(episodes[0]), low)
+    with pytest.raises(ValueError, match="camera_height must be in \\(0, 2.74\\) m .* got 3.0"):
+        MiniWorldVLN(camera_height=3.0)
+    with pytest.raises(ValueError, match="hfov must be in \\(0, 180\\) degrees, got 180"):
+        MiniWorldVLN(hfov=180)
+
+
 def test_houses_have_3_to_6_connected_rooms_and_two_distinct_landmarks_each():
     counts = set()
     for seed in range(60):

@@ -375,7 +375,13 @@ class Workers:
         if n < 1:
             raise ValueError(f"workers must be >= 1, got {n}")
         self.n, self.env, self.cfg, self.threads = n, env, cfg, threads
-        self.spec = dict(image_size=env.image_size, success_distance=env.success_distance, max_steps=env.max_steps)
+        self.spec = dict(
+            image_size=env.image_size,
+            success_distance=env.success_distance,
+            max_steps=env.max_steps,
+            camera_height=env.camera_height,
+            hfov=env.hfov,
+        )
 
     def map(self, model: StreamVLN | None, tasks: list[tuple]) -> list:
         if self.n == 1 or len(tasks) < 2:
@@ -430,7 +436,8 @@ def stage_config(cfg: DictConfig, stage) -> DictConfig:
 
 
 def overrides(cfg: DictConfig, key: str) -> dict:
-    """The non-null entries of the config dict `key` (`vision`, `llm`, `model`: settings over the preset's)."""
+    """The non-null entries of the config dict `key` (`vision`, `llm`, `model`: settings over the preset's;
+    `env`: over `MiniWorldVLN`'s defaults)."""
     return {k: v for k, v in OmegaConf.to_container(cfg.get(key) or OmegaConf.create({})).items() if v is not None}
 
 
@@ -496,7 +503,10 @@ def train(cfg: DictConfig, out: Path) -> dict:
     try:
         for index, (stage, scfg) in enumerate(zip(cfg.stages, stage_cfgs)):
             env = MiniWorldVLN(
-                image_size=size, success_distance=float(scfg.success_distance), max_steps=int(scfg.max_steps)
+                image_size=size,
+                success_distance=float(scfg.success_distance),
+                max_steps=int(scfg.max_steps),
+                **overrides(cfg, "env"),
             )
             workers = Workers(int(cfg.get("workers", 1)), env, scfg, int(cfg.threads))
             episodes = load_miniworld("train", int(stage.episodes), stage.style)

@@ -197,13 +197,14 @@ def _records(
     seed: int,
     modes: tuple[str, ...],
     actions: bool = False,
+    camera: dict | None = None,
     part: slice = slice(None),
 ) -> tuple[dict[str, list[dict]], dict[str, list[tuple[int, int, int]]]]:
     """Per-mode episode records of the held-out episodes `[part]` and, with `actions`, per-mode step
-    logs (`Observed.steps`; else empty)."""
+    logs (`Observed.steps`; else empty). `camera`: `MiniWorldVLN`'s camera_height / hfov."""
     model = StreamVLN.from_pretrained(checkpoint, dtype="float32")
     size = model.vision.config.image_size
-    env = MiniWorldVLN(image_size=size, success_distance=success_distance, max_steps=max_steps)
+    env = MiniWorldVLN(image_size=size, success_distance=success_distance, max_steps=max_steps, **(camera or {}))
     eps = load_miniworld("val_unseen", episodes, style)[part]
     changes: list[np.ndarray] = []
     oracle = OraclePruner(changes, ratio=ratio, seed=seed)
@@ -241,19 +242,21 @@ def sanity(
     modes: tuple[str, ...] = MODES,
     workers: int = 1,
     actions: bool = False,
+    camera: dict | None = None,
 ) -> dict[str, dict]:
     """Means (rates x100) per mode over the first `episodes` held-out episodes, each with `stderr`
     (`standard_errors`); with both `oracle` and `random`, the oracle's entry also has `gap_vs_random`
     (SR points) and `gap_stderr` (over the paired per-episode differences, ddof 1). With `workers` > 1
     the episodes are split over that many spawned processes (one torch thread each; same results).
     With `actions`, every mode's entry also has `actions`: `action_table` of its steps (an extra
-    render per step, to count the goal's patches)."""
+    render per step, to count the goal's patches). `camera`: the env's camera_height / hfov (None: its
+    defaults; give the agent's training camera)."""
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
         raise ValueError(f"modes must be a non-empty subset of {', '.join(MODES)}, got {list(modes)}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    args = (checkpoint, style, episodes, ratio, success_distance, max_steps, seed, tuple(modes), actions)
+    args = (checkpoint, style, episodes, ratio, success_distance, max_steps, seed, tuple(modes), actions, camera)
     n = min(workers, episodes)
     if n == 1:
         parts = [_records(*args)]
@@ -295,6 +298,8 @@ def main() -> None:
     ap.add_argument("--modes", default=",".join(MODES), help="comma-separated subset of " + ", ".join(MODES))
     ap.add_argument("--workers", type=int, default=1, help="processes (one torch thread each)")
     ap.add_argument("--actions", action="store_true", help="also tabulate agent vs teacher actions per step")
+    ap.add_argument("--camera-height", type=float, default=None, help="m (default: the env's)")
+    ap.add_argument("--hfov", type=float, default=None, help="degrees (default: the env's)")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args()
     if args.episodes < 1:
@@ -310,6 +315,7 @@ def main() -> None:
         modes=modes,
         workers=args.workers,
         actions=args.actions,
+        camera={k: v for k, v in (("camera_height", args.camera_height), ("hfov", args.hfov)) if v is not None},
     )
     print(
         f"{args.episodes} val_unseen {args.style} episodes, greedy decoding, success within {args.success_distance:g} m"

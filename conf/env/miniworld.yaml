@@ -1,6 +1,8 @@
 # Embedded MiniWorld houses (eval/envs/miniworld.py): CPU rendering through EGL, walls, geodesic distances.
 name: miniworld
 max_steps: ${oc.select:dataset.max_steps,500}               # the dataset's protocol where it sets one, else VLN-CE's
-image_size: null   # frame side (px); null: the model's input size (zoo agent 112, SigLIP-so400m 384)
+image_size: null   # frame side (px); null: the model's input size (zoo agent 168, SigLIP-so400m 384)
 success_distance: ${oc.select:dataset.success_distance,3.0}  # m; likewise
 signs: true        # room-name signs on the walls
+camera_height: 1.5 # m
+hfov: 60           # degrees (square frames: also the vertical field of view)

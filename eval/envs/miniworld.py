@@ -324,14 +324,19 @@ def _yaw_to_quaternion(dir_rad: float) -> list[float]:
 
 
 class MiniWorldVLN(VLNEnv):
-    """The environment (see `VLNEnv`), with `position` (x, 0, z) and `geodesic(p)` to the goal."""
+    """The environment (see `VLNEnv`), with `position` (x, 0, z) and `geodesic(p)` to the goal.
+    `camera_height` (m) and `hfov` (degrees; the frames are square) set the agent's camera."""
 
     world = None
     seed = None
 
-    def __init__(self, *args, signs: bool = True, **kwargs):
+    def __init__(self, *args, signs: bool = True, camera_height: float = 1.5, hfov: float = 60.0, **kwargs):
         super().__init__(*args, **kwargs)
-        self.signs = signs
+        if not 0 < camera_height < 2.74:
+            raise ValueError(f"camera_height must be in (0, 2.74) m (under MiniWorld's ceiling), got {camera_height!r}")
+        if not 0 < hfov < 180:
+            raise ValueError(f"hfov must be in (0, 180) degrees, got {hfov!r}")
+        self.signs, self.camera_height, self.hfov = signs, float(camera_height), float(hfov)
 
     def _build(self, seed: int) -> None:
         """Make house `seed` the scene. One MiniWorld world serves every house: each new world opens a
@@ -352,6 +357,7 @@ class MiniWorldVLN(VLNEnv):
         self.field = self.grid.distance_field(self.goal[0], self.goal[2])
         self.expert_field = self.expert_grid.distance_field(self.goal[0], self.goal[2])
         agent = self.world.agent
+        agent.cam_height, agent.cam_fov_y = self.camera_height, self.hfov  # square frames: hfov = vertical fov
         agent.pos = np.array([episode.start_position[0], 0.0, episode.start_position[2]])
         agent.dir = yaw_of(episode.start_rotation) + math.pi / 2  # habitat yaw 0 looks along -z
         self._last = None
