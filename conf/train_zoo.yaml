@@ -12,8 +12,8 @@ model:                     # backend settings over the preset's (null: the prese
   vision_window: 0         # int: tower attention within that many patch rows / columns (0: each patch alone)
   num_history: 2           # memory frames a call (the preset's 4)
 env:                       # MiniWorldVLN settings over its defaults (null: the env's)
-  camera_height: null      # m (the env's 1.5)
-  hfov: null               # degrees, square frames (the env's 60)
+  camera_height: null      # m (the env's 1.25)
+  hfov: null               # degrees, square frames (the env's 79)
 init: null                 # a checkpoint folder to fine-tune (with the preset's backend settings); null: random init
 seed: 0
 out: zoo/streamvln_zoo_miniworld
@@ -40,11 +40,11 @@ rollout_views: 0.3         # share of DAgger rollouts in which the agent acts on
                            # teacher labels the states an agent seeing few tokens reaches)
 stop_weight: 1.0           # loss weight of the target tokens of chunks that end in STOP (1: the shipped agent's)
 batch_size: 32
-lm_split: .inf             # LM passes per batch: a new pass for calls under 1/lm_split of its longest (2: ~1.35x faster
-                           # updates, same losses up to float rounding); .inf: one padded pass, the shipped agent's arithmetic
+lm_split: 2                # LM passes per batch: a new pass for calls under 1/lm_split of its longest (the shipped agent's;
+                           # ~1.35x faster updates than .inf, one padded pass, with the same losses up to float rounding)
 lr: 2.0e-3
 weight_decay: 0.01
-eval_episodes: 50
+eval_episodes: 100         # held-out episodes per check
 eval_skip: 300             # held-out checks on val_unseen episodes after these (zoo_sanity, Table I use them)
 keep: best                 # best: save the best held-out round's weights (ties: the later); last: every round's
 threads: 2                 # torch threads of the training process

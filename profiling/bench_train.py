@@ -1,6 +1,6 @@
 """Seconds per training update of the zoo trainer (`tools/train_zoo.fit`'s loss, backward, AdamW step)
-with the LM in passes of similar lengths (`split` 2: `lm_split=2`) against one padded pass (`inf`, the
-trainer's default), side by side on the same batches of expert goal rollouts, with `conf/train_zoo.yaml`'s model.
+with the LM in passes of similar lengths (`split` 2: `lm_split=2`, the trainer's default) against one padded
+pass (`inf`), side by side on the same batches of expert goal rollouts, with `conf/train_zoo.yaml`'s model.
 
     python profiling/bench_train.py --episodes 8 --updates 10
 

@@ -96,14 +96,14 @@ def test_the_camera_is_set_on_every_episode_and_checked():
 
     episodes = load_miniworld("val_unseen", 4)  # two houses
     try:
-        usual = MiniWorldVLN(image_size=32).reset(episodes[0])
+        own = MiniWorldVLN(image_size=32, camera_height=1.5, hfov=60).reset(episodes[0])  # MiniWorld's camera
     except Exception as err:  # no EGL / miniworld on this machine
         pytest.skip(f"MiniWorld cannot render here: {err}")
-    env = MiniWorldVLN(image_size=32, camera_height=1.25, hfov=79)
+    env = MiniWorldVLN(image_size=32)  # StreamVLN's
     low = env.reset(episodes[0])
     env.reset(episodes[3])  # another house: MiniWorld makes a new agent
     agent = env.world.agent
-    assert (agent.cam_height, agent.cam_fov_y) == (1.25, 79.0) and not np.array_equal(low, usual)
+    assert (agent.cam_height, agent.cam_fov_y) == (1.25, 79.0) and not np.array_equal(low, own)
     assert np.array_equal(env.reset(episodes[0]), low)
     with pytest.raises(ValueError, match="camera_height must be in \\(0, 2.74\\) m .* got 3.0"):
         MiniWorldVLN(camera_height=3.0)

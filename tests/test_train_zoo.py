@@ -369,7 +369,7 @@ def test_a_rollout_on_views_acts_on_the_goal_patches_and_restores_the_pruner():
     from tools.train_zoo import rollout
 
     env, _ = _goal_env()
-    env.max_steps = 1  # one call, on a first frame that shows the goal (3 patches of 64)
+    env.max_steps = 1  # one call, on a first frame that shows the goal (2 patches of 64)
     episode = load_miniworld("train", 3, "goal")[2]
     keys = {"max_steps": 1, "chunk": 4, "teacher_stop": 0.5, "prune_fraction": 0.0, "prune_ratios": [0.9]}
     model = StreamVLN.from_preset("zoo_miniworld", seed=0)
@@ -380,7 +380,7 @@ def test_a_rollout_on_views_acts_on_the_goal_patches_and_restores_the_pruner():
     ro = rollout(env, episode, model, 0.5, np.random.default_rng(0), cfg, True)
     assert ro.view == 0.9 and model.pruner is unpruned and "visual_tokens" not in vars(model)
     goal = set(np.flatnonzero(ro.goal_change[0]).tolist())
-    assert model.last_call["step"] == 0 and len(goal) == 3
+    assert model.last_call["step"] == 0 and len(goal) == 2
     assert len(model.last_call["kept_current"]) == 6 and goal <= set(model.last_call["kept_current"])
 
 

@@ -4,5 +4,5 @@ max_steps: ${oc.select:dataset.max_steps,500}               # the dataset's prot
 image_size: null   # frame side (px); null: the model's input size (zoo agent 168, SigLIP-so400m 384)
 success_distance: ${oc.select:dataset.success_distance,3.0}  # m; likewise
 signs: true        # room-name signs on the walls
-camera_height: 1.5 # m
-hfov: 60           # degrees (square frames: also the vertical field of view)
+camera_height: 1.25  # m (StreamVLN's Habitat camera; MiniWorld's own 1.5)
+hfov: 79            # degrees (StreamVLN's; square frames: also the vertical field of view; MiniWorld's 60)

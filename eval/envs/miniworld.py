@@ -325,12 +325,15 @@ def _yaw_to_quaternion(dir_rad: float) -> list[float]:
 
 class MiniWorldVLN(VLNEnv):
     """The environment (see `VLNEnv`), with `position` (x, 0, z) and `geodesic(p)` to the goal.
-    `camera_height` (m) and `hfov` (degrees; the frames are square) set the agent's camera."""
+    `camera_height` (m) and `hfov` (degrees; the frames are square) set the agent's camera; the defaults
+    are StreamVLN's Habitat camera (`habitat.PRESETS`, 1.25 m), under which a goal object stays in view
+    up to its goal point (MiniWorld's own 1.5 m and 60 degrees lose small objects below the frame ~2 m
+    before it)."""
 
     world = None
     seed = None
 
-    def __init__(self, *args, signs: bool = True, camera_height: float = 1.5, hfov: float = 60.0, **kwargs):
+    def __init__(self, *args, signs: bool = True, camera_height: float = 1.25, hfov: float = 79.0, **kwargs):
         super().__init__(*args, **kwargs)
         if not 0 < camera_height < 2.74:
             raise ValueError(f"camera_height must be in (0, 2.74) m (under MiniWorld's ceiling), got {camera_height!r}")
