@@ -118,7 +118,7 @@ def test_miniworld_episode_through_server_equals_run_episode(server):
     out = robot_client.drive(
         str(client.base_url), episode.instruction, robot, mode="step", prefetch=0, echo=lambda *a: None
     )
-    assert len(record["actions"]) == 40 and record["actions"][:3] == [2, 2, 1]  # crosses the 32-step window
+    assert len(record["actions"]) == 40 and record["actions"][:7] == [2] * 6 + [1]  # crosses the 32-step window
     assert out["actions"] == record["actions"]
     assert robot.metrics()["path_length"] == pytest.approx(record["path_length"])
     called = [r for r in out["responses"] if r["model_called"]]
