@@ -503,8 +503,9 @@ def test_goal_removed_renders_the_frame_without_the_goal_object(kind):
         if goal_landmark(env).kind == kind:
             break
     lm, agent = goal_landmark(env), env.world.agent
-    away = (env.goal - [lm.x, 0.0, lm.z]) / np.linalg.norm(env.goal - [lm.x, 0.0, lm.z])  # towards its goal point
-    agent.pos = np.array([lm.x, 0.0, lm.z]) + 2.0 * away  # 2 m from the object, facing it
+    centre = np.array([lm.x, 0.0, lm.z])
+    away = (env.goal - centre) / np.linalg.norm(env.goal - centre)  # towards its goal point
+    agent.pos = centre + 2.0 * away  # 2 m from the object, facing it
     agent.dir = np.arctan2(away[2], -away[0])  # MiniWorld: dir_vec = (cos d, 0, -sin d) = -away
     change = patch_change(env.observe(), GoalRemoved(env)(), 4)
     assert goal_landmark(env).kind == kind and change.sum() > 0
