@@ -88,8 +88,8 @@ def build_agent(cfg: DictConfig, device: str | None = None):
 
 
 def run_episode(agent, env, episode: Episode) -> dict:
-    """Roll out one episode; returns its record (ids, instruction, metrics, steps, tokens, latency).
-    Distances to the goal are geodesic where the env has `geodesic(p)`."""
+    """Roll out one episode; returns its record (ids, instruction, metrics, final position, steps,
+    tokens, latency). Distances to the goal are geodesic where the env has `geodesic(p)`."""
     obs = env.reset(episode)
     agent.reset(episode.instruction)
     positions, actions, latency, kept, kept_history = [env.position.copy()], [], [], [], []
@@ -116,6 +116,7 @@ def run_episode(agent, env, episode: Episode) -> dict:
         "scene_id": episode.scene_id,
         "instruction": episode.instruction,
         **metrics,
+        "final_position": positions[-1].tolist(),
         "actions": actions,
         "latency_ms": latency,
         "kept_current_tokens": kept,

@@ -161,6 +161,7 @@ def test_geodesic_distance_is_used_where_the_env_has_one():
     ep = load_dataset(config().dataset)[0]
     rec = run_episode(Agent(), Env(), ep)
     assert rec["navigation_error"] == 10.0 and rec["start_goal_distance"] == 10.0 and rec["success"] == 0.0
+    assert rec["final_position"] == [0.0, 0.0, 0.0]
 
 
 @pytest.mark.slow

@@ -1,0 +1,139 @@
+"""How the embedded agent fails: the episodes of MiniWorld evaluation runs by outcome.
+
+    python tools/failures.py /work/runs/table1 [--out results/embedded] [--near 2.0]
+
+Reads the run folders of `eval/run.py` under the given paths (as `tools/collect.py` finds them),
+read-only, and sorts every episode into one outcome, the first that applies:
+
+- `success`: STOP inside the success radius;
+- `other_object`: STOP outside it, nearer to another object's surface than to the goal object's and
+  within `--near` m of it (the agent went to the wrong object);
+- `stopped_after_reaching`: STOP elsewhere, after having been inside the radius (OS but not SR);
+- `stopped_short`: STOP elsewhere, never inside the radius;
+- `walked_past`: the step limit, after having been inside the radius;
+- `searching`: the step limit, never inside the radius.
+
+Where the records lack `final_position` (runs before it was recorded) the episode's actions are
+replayed in the run's env (deterministic). Prints a markdown table (percent of each run's episodes,
+runs ordered as in Table I) and writes `failures.md` and `failures.csv` to `--out` when given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from eval.envs.miniworld import Landmark, MiniWorldVLN, load_miniworld  # noqa: E402
+from tools.collect import display_name, find_run_folders, load_run, method_order, read_episodes  # noqa: E402
+from tools.zoo_sanity import goal_landmark  # noqa: E402
+
+OUTCOMES = ("success", "other_object", "stopped_after_reaching", "stopped_short", "walked_past", "searching")
+
+
+def surface_distance(lm: Landmark, x: float, z: float) -> float:
+    """Distance (m) from the floor point (x, z) to the landmark's surface (its footprint circle)."""
+    return max(float(np.hypot(lm.x - x, lm.z - z)) - lm.radius, 0.0)
+
+
+def outcome(record: dict, final: np.ndarray, goal: Landmark, landmarks: list[Landmark], near: float) -> str:
+    """The outcome (see the module docstring) of an episode record that ended at `final` (x, y, z)."""
+    if near <= 0:
+        raise ValueError(f"near must be > 0 m, got {near!r}")
+    if record["success"]:
+        return "success"
+    reached = bool(record["oracle_success"])
+    if not (record["actions"] and record["actions"][-1] == 0):
+        return "walked_past" if reached else "searching"
+    x, z = float(final[0]), float(final[2])
+    to_goal = surface_distance(goal, x, z)
+    others = [surface_distance(lm, x, z) for lm in landmarks if lm != goal]
+    if others and min(others) < min(to_goal, near):
+        return "other_object"
+    return "stopped_after_reaching" if reached else "stopped_short"
+
+
+def _env(cfg: dict) -> MiniWorldVLN:
+    env = dict(cfg.get("env") or {})
+    if env.pop("name", "miniworld") != "miniworld":
+        raise ValueError(f"failures needs MiniWorld runs, got env {cfg['env']['name']!r}")
+    env["image_size"] = 32  # positions do not depend on the frame size
+    return MiniWorldVLN(**env)
+
+
+def run_outcomes(folder: Path, near: float, warnings: list[str]) -> tuple[str, float, list[str]]:
+    """(method, ratio, the outcome of every finished episode) of one run folder."""
+    run = load_run(folder, warnings)
+    path = folder / "config.yaml"
+    cfg = (yaml.safe_load(path.read_text()) if path.exists() else None) or {}
+    data = cfg.get("dataset") or {}
+    if not str(data.get("name", "")).startswith("miniworld"):
+        raise ValueError(f"{folder}: failures needs MiniWorld runs, got dataset {data.get('name')!r}")
+    env = _env(cfg)
+    episodes = {e.episode_id: e for e in load_miniworld(data["split"], int(data["count"]), data["style"])}
+    found = []
+    for rec in read_episodes(folder, warnings):
+        env.reset(episodes[rec["episode_id"]])
+        if "final_position" in rec:
+            final = np.asarray(rec["final_position"], dtype=np.float64)
+        else:
+            for action in rec["actions"]:
+                if action == 0:
+                    break
+                env.step(action)
+            final = env.position
+        found.append(outcome(rec, final, goal_landmark(env), env.house.landmarks, near))
+    return run.method, run.ratio, found
+
+
+def table(rows: list[tuple[str, float, list[str]]]) -> str:
+    """Markdown: one row per (method, ratio, outcomes), percent of its episodes per outcome."""
+    head = "| method | ratio | episodes | " + " | ".join(OUTCOMES) + " |"
+    lines = [head, "|" + "---|" * (len(OUTCOMES) + 3)]
+    for method, ratio, found in rows:
+        shares = [100.0 * found.count(o) / max(len(found), 1) for o in OUTCOMES]
+        lines.append(
+            f"| {display_name(method)} | {ratio:g} | {len(found)} | " + " | ".join(f"{s:.1f}" for s in shares) + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("paths", nargs="+", help="run folders or folders above them")
+    parser.add_argument("--near", type=float, default=2.0, help="m from another object's surface (other_object)")
+    parser.add_argument("--out", help="folder for failures.md and failures.csv")
+    args = parser.parse_args(argv)
+    folders = sorted({f for p in args.paths for f in find_run_folders(Path(p))})
+    if not folders:
+        raise SystemExit(f"no run folders under {', '.join(args.paths)}")
+    warnings: list[str] = []
+    rows = [run_outcomes(folder, args.near, warnings) for folder in folders]
+    rows.sort(key=lambda r: (method_order(r[0]), r[1]))
+    text = table(rows)
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(text, end="")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "failures.md").write_text(text)
+        with open(out / "failures.csv", "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["method", "ratio", "outcome", "episodes", "percent"])
+            for method, ratio, found in rows:
+                for o in OUTCOMES:
+                    writer.writerow(
+                        [method, ratio, o, found.count(o), round(100.0 * found.count(o) / max(len(found), 1), 2)]
+                    )
+
+
+if __name__ == "__main__":
+    main()
