@@ -1,6 +1,6 @@
 """How the embedded agent fails: the episodes of MiniWorld evaluation runs by outcome.
 
-    python tools/failures.py /work/runs/table1 [--out results/embedded] [--near 2.0]
+    python tools/failures.py /work/runs/table1 [--out results/embedded] [--near 2.0] [--workers 2]
 
 Reads the run folders of `eval/run.py` under the given paths (as `tools/collect.py` finds them),
 read-only, and sorts every episode into one outcome, the first that applies:
@@ -14,14 +14,16 @@ read-only, and sorts every episode into one outcome, the first that applies:
 - `searching`: the step limit, never inside the radius.
 
 Where the records lack `final_position` (runs before it was recorded) the episode's actions are
-replayed in the run's env (deterministic). Prints a markdown table (percent of each run's episodes,
-runs ordered as in Table I) and writes `failures.md` and `failures.csv` to `--out` when given.
+replayed in the run's env (deterministic; `--workers N` replays N run folders at a time). Prints a
+markdown table (percent of each run's episodes, runs ordered as in Table I) and writes `failures.md`
+and `failures.csv` to `--out` when given.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import multiprocessing
 import sys
 from pathlib import Path
 
@@ -93,6 +95,11 @@ def run_outcomes(folder: Path, near: float, warnings: list[str]) -> tuple[str, f
     return run.method, run.ratio, found
 
 
+def _outcomes(task: tuple[Path, float]) -> tuple[tuple[str, float, list[str]], list[str]]:
+    warnings: list[str] = []
+    return run_outcomes(*task, warnings), warnings
+
+
 def table(rows: list[tuple[str, float, list[str]]]) -> str:
     """Markdown: one row per (method, ratio, outcomes), percent of its episodes per outcome."""
     head = "| method | ratio | episodes | " + " | ".join(OUTCOMES) + " |"
@@ -110,12 +117,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("paths", nargs="+", help="run folders or folders above them")
     parser.add_argument("--near", type=float, default=2.0, help="m from another object's surface (other_object)")
     parser.add_argument("--out", help="folder for failures.md and failures.csv")
+    parser.add_argument("--workers", type=int, default=1, help="processes, one run folder each at a time")
     args = parser.parse_args(argv)
     folders = sorted({f for p in args.paths for f in find_run_folders(Path(p))})
     if not folders:
         raise SystemExit(f"no run folders under {', '.join(args.paths)}")
-    warnings: list[str] = []
-    rows = [run_outcomes(folder, args.near, warnings) for folder in folders]
+    if args.workers < 1:
+        raise SystemExit(f"--workers must be >= 1, got {args.workers}")
+    tasks = [(folder, args.near) for folder in folders]
+    if args.workers > 1:
+        with multiprocessing.get_context("spawn").Pool(min(args.workers, len(tasks))) as pool:
+            done = pool.map(_outcomes, tasks)
+    else:
+        done = [_outcomes(t) for t in tasks]
+    rows, warnings = [row for row, _ in done], [w for _, found in done for w in found]
     rows.sort(key=lambda r: (method_order(r[0]), r[1]))
     text = table(rows)
     for w in warnings:
