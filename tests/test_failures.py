@@ -44,6 +44,27 @@ def test_other_object_needs_another_object_nearer_than_the_goal():
         outcome(rec(), np.zeros(3), GOAL, [GOAL], 0)
 
 
+@pytest.mark.parametrize("actions", [[1, 2, 1, 1, 3, 1, 0, 1, 1], [1, 1, 2] * 10, [], [0, 1]])
+def test_replay_moves_as_step_does_up_to_stop_and_the_step_limit(actions):
+    from eval.envs.kinematic import KinematicEnv
+    from eval.run import load_dataset
+    from tests.test_run import config
+
+    episode = load_dataset(config().dataset)[0]
+    env = KinematicEnv(max_steps=12, image_size=8)
+    env.reset(episode)
+    for a in actions:
+        if env.done:
+            break
+        env.step(a)
+    stepped = env.position.copy()
+    final = env.replay(episode, actions)
+    np.testing.assert_array_equal(final, stepped)
+    assert not np.array_equal(final, episode.start_position) or actions[:1] in ([], [0])
+    with pytest.raises(ValueError, match="actions must be 0 .* got 4"):
+        env.replay(episode, [1, 4])
+
+
 class Scripted:
     """An agent that plays fixed actions."""
 

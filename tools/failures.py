@@ -82,15 +82,10 @@ def run_outcomes(folder: Path, near: float, warnings: list[str]) -> tuple[str, f
     episodes = {e.episode_id: e for e in load_miniworld(data["split"], int(data["count"]), data["style"])}
     found = []
     for rec in read_episodes(folder, warnings):
-        env.reset(episodes[rec["episode_id"]])
-        if "final_position" in rec:
-            final = np.asarray(rec["final_position"], dtype=np.float64)
-        else:
-            for action in rec["actions"]:
-                if action == 0:
-                    break
-                env.step(action)
-            final = env.position
+        recorded = rec.get("final_position")
+        final = env.replay(episodes[rec["episode_id"]], [] if recorded else rec["actions"])  # starts the episode
+        if recorded:
+            final = np.asarray(recorded, dtype=np.float64)
         found.append(outcome(rec, final, goal_landmark(env), env.house.landmarks, near))
     return run.method, run.ratio, found
 

@@ -49,6 +49,19 @@ class VLNEnv:
             self._move(action)
         return self.observe()
 
+    def replay(self, episode: Episode, actions: list[int]) -> np.ndarray:
+        """Start `episode` and apply `actions` up to the first STOP or the step limit, without rendering
+        (the moves `step` makes); returns the final `position`. The env is left unobserved: `reset` next."""
+        bad = [a for a in actions if a not in (0, 1, 2, 3)]
+        if bad:
+            raise ValueError(f"actions must be 0 (STOP), 1 (FORWARD), 2 (LEFT) or 3 (RIGHT), got {bad[0]!r}")
+        self._start(episode)
+        for action in actions[: self.max_steps]:
+            if action == 0:
+                break
+            self._move(action)
+        return np.array(self.position, dtype=np.float64)
+
     def _start(self, episode: Episode) -> None:
         raise NotImplementedError
 
