@@ -153,7 +153,8 @@ def read_episodes(folder: Path, warnings: list[str]) -> list[dict]:
     return records
 
 
-def _read_yaml(path: Path) -> dict:
+def read_yaml(path: Path) -> dict:
+    """The mapping in a YAML file; {} when it is missing or holds something else."""
     if not path.exists():
         return {}
     data = yaml.safe_load(path.read_text())
@@ -169,7 +170,7 @@ def _expected_episodes(cfg: dict) -> int | None:
 def load_run(folder: str | Path, warnings: list[str]) -> Run:
     """Read one run folder (see the module docstring for the statuses)."""
     folder = Path(folder)
-    cfg = _read_yaml(folder / "config.yaml")
+    cfg = read_yaml(folder / "config.yaml")
     summary_path, failed_path = folder / "summary.json", folder / "failed.txt"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
     match = FOLDER_RE.match(folder.name)
@@ -225,7 +226,7 @@ def find_run_folders(path: Path) -> list[Path]:
 def sweep_cells(multirun_yaml: Path) -> list[tuple[str, str, float, int | None]]:
     """(dataset, method, ratio, keep) of every job a Hydra sweep's `multirun.yaml` launched; [] when
     its overrides use sweep functions this reader does not expand."""
-    cfg = _read_yaml(multirun_yaml)
+    cfg = read_yaml(multirun_yaml)
     task = ((cfg.get("hydra") or {}).get("overrides") or {}).get("task") or []
     values = {
         "pruner": [str((cfg.get("pruner") or {}).get("name"))],

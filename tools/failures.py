@@ -28,13 +28,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from eval.envs.miniworld import Landmark, MiniWorldVLN, load_miniworld  # noqa: E402
-from tools.collect import display_name, find_run_folders, load_run, method_order, read_episodes  # noqa: E402
+from tools.collect import display_name, find_run_folders, load_run, method_order, read_episodes, read_yaml  # noqa: E402
 from tools.zoo_sanity import goal_landmark  # noqa: E402
 
 OUTCOMES = ("success", "other_object", "stopped_after_reaching", "stopped_short", "walked_past", "searching")
@@ -73,8 +72,7 @@ def _env(cfg: dict) -> MiniWorldVLN:
 def run_outcomes(folder: Path, near: float, warnings: list[str]) -> tuple[str, float, list[str]]:
     """(method, ratio, the outcome of every finished episode) of one run folder."""
     run = load_run(folder, warnings)
-    path = folder / "config.yaml"
-    cfg = (yaml.safe_load(path.read_text()) if path.exists() else None) or {}
+    cfg = read_yaml(folder / "config.yaml")
     data = cfg.get("dataset") or {}
     if not str(data.get("name", "")).startswith("miniworld"):
         raise ValueError(f"{folder}: failures needs MiniWorld runs, got dataset {data.get('name')!r}")

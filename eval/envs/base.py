@@ -9,6 +9,7 @@ import numpy as np
 from ..datasets import Episode
 
 FORWARD_M, TURN_DEG = 0.25, 15.0  # VLN-CE: MOVE_FORWARD 0.25 m, TURN_LEFT / TURN_RIGHT 15 degrees
+ACTIONS, ACTION_NAMES = (0, 1, 2, 3), "0 (STOP), 1 (FORWARD), 2 (LEFT) or 3 (RIGHT)"
 
 
 def yaw_of(quaternion: np.ndarray) -> float:
@@ -38,8 +39,27 @@ class VLNEnv:
         return self.stop_called or self.steps >= self.max_steps
 
     def step(self, action: int) -> np.ndarray:
-        if action not in (0, 1, 2, 3):
-            raise ValueError(f"action must be 0 (STOP), 1 (FORWARD), 2 (LEFT) or 3 (RIGHT), got {action!r}")
+        self._advance(action)
+        return self.observe()
+
+    def replay(self, episode: Episode, actions: list[int]) -> np.ndarray:
+        """Start `episode` and take `actions` as `step` does, up to the first STOP or the step limit, without
+        rendering; returns the final `position`. The env is left unobserved: `reset` next."""
+        bad = [a for a in actions if a not in ACTIONS]
+        if bad:
+            raise ValueError(f"actions must be {ACTION_NAMES}, got {bad[0]!r}")
+        self._start(episode)
+        self.steps, self.stop_called = 0, False
+        for action in actions:
+            if self.done:
+                break
+            self._advance(action)
+        return np.array(self.position, dtype=np.float64)
+
+    def _advance(self, action: int) -> None:
+        """One step's bookkeeping and move (no frame)."""
+        if action not in ACTIONS:
+            raise ValueError(f"action must be {ACTION_NAMES}, got {action!r}")
         if self.done:
             raise RuntimeError("episode is over; call reset()")
         self.steps += 1
@@ -47,20 +67,6 @@ class VLNEnv:
             self.stop_called = True
         else:
             self._move(action)
-        return self.observe()
-
-    def replay(self, episode: Episode, actions: list[int]) -> np.ndarray:
-        """Start `episode` and apply `actions` up to the first STOP or the step limit, without rendering
-        (the moves `step` makes); returns the final `position`. The env is left unobserved: `reset` next."""
-        bad = [a for a in actions if a not in (0, 1, 2, 3)]
-        if bad:
-            raise ValueError(f"actions must be 0 (STOP), 1 (FORWARD), 2 (LEFT) or 3 (RIGHT), got {bad[0]!r}")
-        self._start(episode)
-        for action in actions[: self.max_steps]:
-            if action == 0:
-                break
-            self._move(action)
-        return np.array(self.position, dtype=np.float64)
 
     def _start(self, episode: Episode) -> None:
         raise NotImplementedError
