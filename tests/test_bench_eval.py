@@ -1,6 +1,6 @@
 """The embedded-benchmark throughput script: same steps for every method, parts add up, table values."""
 
-import pytest
+from rendering import skip_unless_miniworld_renders
 
 from profiling.bench_eval import table
 
@@ -14,10 +14,8 @@ def test_table_reports_throughput_and_shares():
 def test_every_method_runs_the_same_steps_and_parts_fit_in_the_total():
     from profiling.bench_eval import run
 
-    try:
-        stats = run("streamvln", "tiny", ["none", "ours"], 0.9, episodes=1, size=32, max_steps=4)
-    except Exception as err:  # no EGL / miniworld on this machine
-        pytest.skip(f"MiniWorld cannot render here: {err}")
+    skip_unless_miniworld_renders()
+    stats = run("streamvln", "tiny", ["none", "ours"], 0.9, episodes=1, size=32, max_steps=4)
     assert stats["none"]["steps"] == stats["ours"]["steps"] == 4
     for t in stats.values():
         assert t["episodes"] == 1 and t["vision"] + t["pruner"] + t["llm"] <= t["act"]

@@ -1,6 +1,7 @@
 """The training-update benchmark: both LM pass settings compute the same loss; the table's ratios."""
 
 import pytest
+from rendering import skip_unless_miniworld_renders
 
 from profiling.bench_train import ONE_PASS, table
 
@@ -16,10 +17,8 @@ def test_table_gives_each_settings_ratio_to_one_pass():
 def test_both_settings_train_on_the_same_batches_to_the_same_loss():
     from profiling.bench_train import run
 
-    try:
-        stats = run(episodes=1, updates=2, image_size=56)
-    except Exception as err:  # no EGL / miniworld on this machine
-        pytest.skip(f"MiniWorld cannot render here: {err}")
+    skip_unless_miniworld_renders()
+    stats = run(episodes=1, updates=2, image_size=56)
     grouped, one = stats.values()
     assert grouped["loss"] == pytest.approx(one["loss"], rel=1e-4)
     assert grouped["loss"] > 0 and grouped["seconds"] > 0 and one["seconds"] > 0

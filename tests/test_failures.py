@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import yaml
+from rendering import skip_unless_miniworld_renders
 
 from eval.envs.miniworld import Landmark
 from tools.failures import OUTCOMES, main, outcome, surface_distance
@@ -83,12 +84,9 @@ def test_replayed_and_recorded_final_positions_give_the_same_outcomes(tmp_path, 
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
     from eval.run import run_episode
 
-    try:
-        env = MiniWorldVLN(image_size=32, success_distance=1.0, max_steps=40)
-        episodes = load_miniworld("val_unseen", 3, "goal")
-        env.reset(episodes[0])
-    except Exception as err:  # no EGL / miniworld on this machine
-        pytest.skip(f"MiniWorld cannot render here: {err}")
+    skip_unless_miniworld_renders()
+    env = MiniWorldVLN(image_size=32, success_distance=1.0, max_steps=40)
+    episodes = load_miniworld("val_unseen", 3, "goal")
     scripts = [episodes[0].gt_actions, [2] * 3 + [1] * 8 + [0], [3] * 50]  # the expert; a walk; the step limit
     records = [run_episode(Scripted(a), env, e) for a, e in zip(scripts, episodes)]
     cfg = {

@@ -23,6 +23,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 import robot_client  # noqa: E402
 import serve  # noqa: E402
+from rendering import skip_unless_miniworld_renders
 
 # seed 7: a tiny random StreamVLN that moves (most seeds STOP at once), ours at 0.9 keeps 72 of 729
 OVERRIDES = ["seed=7", "model.checkpoint=null", "pruner=ours", "ratio=0.9", "serve.mode=chunk", "serve.max_steps=100"]
@@ -107,12 +108,9 @@ def test_miniworld_episode_through_server_equals_run_episode(server):
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
 
     client, cfg, _ = server
-    try:
-        env = MiniWorldVLN(max_steps=40, image_size=64)
-        episode = load_miniworld("val_unseen", 1)[0]
-        env.reset(episode)
-    except Exception as err:  # no EGL / miniworld on this machine
-        pytest.skip(f"MiniWorld cannot render here: {err}")
+    skip_unless_miniworld_renders()
+    env = MiniWorldVLN(max_steps=40, image_size=64)
+    episode = load_miniworld("val_unseen", 1)[0]
     record = run_episode(build_agent(cfg), env, episode)
     robot = robot_client.EnvRobot(env, episode)
     out = robot_client.drive(

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
+from rendering import skip_unless_miniworld_renders
 
 from models.streamvln import StreamVLN, parse_actions
 from pruners import build_pruner
@@ -39,12 +40,10 @@ def test_fitting_two_calls_makes_the_agent_execute_them():
 def _goal_env():
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
 
-    try:
-        env = MiniWorldVLN(image_size=32)
-        episode = load_miniworld("train", 1, "goal")[0]
-        env.reset(episode)
-    except Exception as err:  # no EGL / miniworld on this machine
-        pytest.skip(f"MiniWorld cannot render here: {err}")
+    skip_unless_miniworld_renders()
+    env = MiniWorldVLN(image_size=32)
+    episode = load_miniworld("train", 1, "goal")[0]
+    env.reset(episode)
     return env, episode
 
 

@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-import pytest
+from rendering import skip_unless_miniworld_renders
 
 from models.streamvln import StreamVLN
 
@@ -16,11 +16,8 @@ def test_the_zoo_agent_loads_with_its_preset_shapes_and_reaches_recorded_goals()
     model = StreamVLN.from_pretrained(str(ZOO), dtype="float32")
     assert (model.grid, model.window_size, model.num_history, model.spatial_pool) == (12, 4, 2, "none")
     assert (model.vision.window, model.keep_positions, model.vision.config.image_size) == (0, True, 168)
-    try:
-        env = MiniWorldVLN(image_size=168, success_distance=1.0, max_steps=120)
-        episodes = load_miniworld("val_unseen", 4, "goal")
-        env.reset(episodes[0])
-    except Exception as err:  # no EGL / miniworld on this machine
-        pytest.skip(f"MiniWorld cannot render here: {err}")
+    skip_unless_miniworld_renders()
+    env = MiniWorldVLN(image_size=168, success_distance=1.0, max_steps=120)
+    episodes = load_miniworld("val_unseen", 4, "goal")
     records = [run_episode(model, env, e) for e in episodes]
     assert sum(r["success"] for r in records) >= 2  # episodes 1 and 3 here; random weights reach none
