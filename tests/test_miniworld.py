@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from rendering import skip_unless_miniworld_renders
 
 from eval.envs.miniworld import (
     GOAL_PHRASES,
@@ -54,12 +55,9 @@ def test_geodesic_is_at_least_euclidean():
 def test_expert_reaches_the_goal_in_miniworld():
     from eval.envs.miniworld import MiniWorldVLN
 
-    try:
-        env = MiniWorldVLN(image_size=32)
-        episodes = load_miniworld("val_unseen", 4) + load_miniworld("val_unseen", 3, "rxr")
-        env.reset(episodes[0])
-    except Exception as err:  # no EGL / miniworld on this machine
-        pytest.skip(f"MiniWorld cannot render here: {err}")
+    skip_unless_miniworld_renders()
+    env = MiniWorldVLN(image_size=32)
+    episodes = load_miniworld("val_unseen", 4) + load_miniworld("val_unseen", 3, "rxr")
     wins = []
     for e in episodes:
         obs = env.reset(e)
@@ -76,12 +74,10 @@ def test_expert_reaches_the_goal_in_miniworld():
 def test_one_world_serves_every_house_and_renders_as_a_fresh_one():
     from eval.envs.miniworld import MiniWorldVLN
 
-    try:
-        env = MiniWorldVLN(image_size=32)
-        episodes = load_miniworld("val_unseen", 7)  # three houses
-        first = env.reset(episodes[6])
-    except Exception as err:  # no EGL / miniworld on this machine
-        pytest.skip(f"MiniWorld cannot render here: {err}")
+    skip_unless_miniworld_renders()
+    env = MiniWorldVLN(image_size=32)
+    episodes = load_miniworld("val_unseen", 7)  # three houses
+    first = env.reset(episodes[6])
     world = env.world
     env.reset(episodes[0])
     env.step(1)
@@ -95,10 +91,8 @@ def test_the_camera_is_set_on_every_episode_and_checked():
     from eval.envs.miniworld import MiniWorldVLN
 
     episodes = load_miniworld("val_unseen", 4)  # two houses
-    try:
-        own = MiniWorldVLN(image_size=32, camera_height=1.5, hfov=60).reset(episodes[0])  # MiniWorld's camera
-    except Exception as err:  # no EGL / miniworld on this machine
-        pytest.skip(f"MiniWorld cannot render here: {err}")
+    skip_unless_miniworld_renders()
+    own = MiniWorldVLN(image_size=32, camera_height=1.5, hfov=60).reset(episodes[0])  # MiniWorld's camera
     env = MiniWorldVLN(image_size=32)  # StreamVLN's
     low = env.reset(episodes[0])
     env.reset(episodes[3])  # another house: MiniWorld makes a new agent
@@ -186,17 +180,15 @@ def test_signs_avoid_doorways():
 def test_landmark_radii_match_the_miniworld_entities():
     from eval.envs.miniworld import _miniworld
 
-    try:
-        mw, entity = _miniworld()
+    skip_unless_miniworld_renders()
+    mw, entity = _miniworld()
 
-        class World(mw.MiniWorldEnv):
-            def _gen_world(self):
-                self.add_rect_room(0, 4, 0, 4)
-                self.place_agent()
+    class World(mw.MiniWorldEnv):
+        def _gen_world(self):
+            self.add_rect_room(0, 4, 0, 4)
+            self.place_agent()
 
-        World(obs_width=16, obs_height=16).reset(seed=0)
-    except Exception as err:  # no EGL / miniworld on this machine
-        pytest.skip(f"MiniWorld cannot render here: {err}")
+    World(obs_width=16, obs_height=16).reset(seed=0)
     for kind, (size, radius, _) in LANDMARKS.items():
         if kind in ("box", "ball", "key"):
             ent = {"box": entity.Box, "ball": entity.Ball, "key": entity.Key}[kind](color="red")
@@ -214,3 +206,52 @@ def test_goal_style_starts_in_the_landmarks_room_and_names_it():
         words = e["instruction"]["instruction_text"]
         assert any(words == p.format(lm.words) for lm in house.landmarks for p in GOAL_PHRASES)
     assert np.mean([e["info"]["geodesic_distance"] for e in eps]) > 3.0
+
+
+def _miniworld_texture(name: str) -> str:
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.find_spec("miniworld")
+    if spec is None:
+        pytest.skip("miniworld is not installed")
+    return str(Path(spec.origin).parent / "textures" / name)
+
+
+@pytest.mark.parametrize("name", ["cardboard_4.png", "water_3.png", "logo_mila_1.png"])  # RGB, palette, RGBA 1024x510
+def test_texture_rows_give_the_rgb_pyglet_decodes(name):
+    from eval.envs.miniworld import texture_rows
+
+    skip_unless_miniworld_renders()  # sets pyglet up headless
+    import pyglet
+
+    path = _miniworld_texture(name)
+    img = pyglet.image.load(path)  # pyglet's own decoding and conversion (what MiniWorld uploads)
+    ref = np.frombuffer(img.get_image_data().get_data("RGBA", img.width * 4), np.uint8)
+    ref = ref.reshape(img.height, img.width, 4)
+    rows = texture_rows(path)
+    assert rows.shape == ref.shape and rows.dtype == np.uint8
+    np.testing.assert_array_equal(rows[..., :3], ref[..., :3])  # GL_RGB textures drop the alpha channel
+
+
+def test_the_texture_loader_uploads_the_image_rows_with_mipmaps():
+    from pyglet import gl
+
+    from eval.envs.miniworld import MiniWorldVLN, _load_texture, texture_rows
+
+    skip_unless_miniworld_renders()
+    MiniWorldVLN(image_size=16).reset(load_miniworld("val_unseen", 1)[0])  # a current GL context
+    path = _miniworld_texture("logo_mila_1.png")
+    tex = _load_texture(None, path)
+    height, width = texture_rows(path).shape[:2]
+    assert (tex.target, tex.width, tex.height) == (gl.GL_TEXTURE_2D, width, height)
+    gl.glBindTexture(gl.GL_TEXTURE_2D, tex.id)
+    gl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
+    buf = (gl.GLubyte * (width * height * 3))()
+    gl.glGetTexImage(gl.GL_TEXTURE_2D, 0, gl.GL_RGB, gl.GL_UNSIGNED_BYTE, buf)
+    level = gl.GLint()
+    gl.glGetTexParameteriv(gl.GL_TEXTURE_2D, gl.GL_TEXTURE_MIN_FILTER, level)
+    gl.glBindTexture(gl.GL_TEXTURE_2D, 0)
+    got = np.frombuffer(bytes(buf), np.uint8).reshape(height, width, 3)
+    np.testing.assert_array_equal(got, texture_rows(path)[..., :3])
+    assert level.value == gl.GL_LINEAR_MIPMAP_LINEAR

@@ -89,12 +89,43 @@ def _miniworld():
         pyglet.options["headless"] = True
         import miniworld.entity as entity
         import miniworld.miniworld as mw
+        import miniworld.opengl as opengl
     except ImportError as err:
         raise ImportError(
             "env=miniworld needs miniworld==2.1.0 and pyglet==1.5.31 (pip install -e .) and the EGL libraries "
             "(apt-get install libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libglu1-mesa libopengl0 libgbm1)"
         ) from err
+    opengl.Texture.load = classmethod(_load_texture)  # rooms, entities and meshes all load through it
     return mw, entity
+
+
+def texture_rows(path: str) -> np.ndarray:
+    """An image file's RGBA pixels `(H, W, 4)` uint8 with the rows bottom up (GL's order)."""
+    from PIL import Image
+
+    with Image.open(path) as img:
+        return np.ascontiguousarray(np.asarray(img.convert("RGBA"))[::-1])
+
+
+def _load_texture(cls, path: str):
+    """MiniWorld's `Texture.load` with Pillow decoding the PNG: the same GL texture (the image's RGB
+    channels, mipmaps, trilinear filtering; frames identical) without pyglet's pure-Python pixel
+    conversion, which took ~0.3-1 s a texture, once per process."""
+    import pyglet
+    from pyglet import gl
+
+    rgba = texture_rows(path)
+    height, width = rgba.shape[:2]
+    tex = pyglet.image.Texture.create(width, height)
+    gl.glEnable(tex.target)
+    gl.glBindTexture(tex.target, tex.id)
+    gl.glTexImage2D(gl.GL_TEXTURE_2D, 0, gl.GL_RGB, width, height, 0, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE, rgba.tobytes())
+    gl.glHint(gl.GL_GENERATE_MIPMAP_HINT, gl.GL_NICEST)
+    gl.glGenerateMipmap(gl.GL_TEXTURE_2D)
+    gl.glTexParameteri(gl.GL_TEXTURE_2D, gl.GL_TEXTURE_MAG_FILTER, gl.GL_LINEAR)
+    gl.glTexParameteri(gl.GL_TEXTURE_2D, gl.GL_TEXTURE_MIN_FILTER, gl.GL_LINEAR_MIPMAP_LINEAR)
+    gl.glBindTexture(gl.GL_TEXTURE_2D, 0)
+    return tex
 
 
 @dataclass(frozen=True)
