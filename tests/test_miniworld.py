@@ -209,13 +209,12 @@ def test_goal_style_starts_in_the_landmarks_room_and_names_it():
 
 
 def _miniworld_texture(name: str) -> str:
-    import importlib.util
+    """The path of one of MiniWorld's textures (call after `skip_unless_miniworld_renders`)."""
     from pathlib import Path
 
-    spec = importlib.util.find_spec("miniworld")
-    if spec is None:
-        pytest.skip("miniworld is not installed")
-    return str(Path(spec.origin).parent / "textures" / name)
+    import miniworld.opengl
+
+    return str(Path(miniworld.opengl.__file__).parent / "textures" / name)
 
 
 @pytest.mark.parametrize("name", ["cardboard_4.png", "water_3.png", "logo_mila_1.png"])  # RGB, palette, RGBA 1024x510
