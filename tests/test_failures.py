@@ -100,9 +100,11 @@ def test_replayed_and_recorded_final_positions_give_the_same_outcomes(tmp_path, 
         folder.mkdir(parents=True)
         (folder / "config.yaml").write_text(yaml.safe_dump({**cfg, "ratio": float(name[-3:])}))
         lines = [json.dumps({k: v for k, v in r.items() if keep or k != "final_position"}) for r in records]
-        (folder / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+        (folder / "episodes.jsonl").write_text("\n".join(lines) + "\n" + ('{"episode_id": "x' if keep else ""))
     main([str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--workers", "2"])  # one folder each
-    out = capsys.readouterr().out.splitlines()  # (MiniWorld may print first)
+    captured = capsys.readouterr()
+    assert captured.err.count("skipping a truncated last line") == 1  # ours_r0.9's, read once
+    out = captured.out.splitlines()  # (MiniWorld may print first)
     table = out[next(i for i, line in enumerate(out) if line.startswith("| method |")) :]
     assert table[2].split("|")[4:] == table[3].split("|")[4:]  # the same shares at both "ratios"
     rows = list(csv_rows(tmp_path / "out" / "failures.csv"))

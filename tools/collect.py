@@ -88,6 +88,7 @@ class Run:
     expected: int | None = None
     note: str = ""
     info: dict = field(default_factory=dict)
+    records: list[dict] = field(default_factory=list, repr=False)  # the finished episodes' records, as read
 
     @property
     def group(self) -> tuple:
@@ -183,7 +184,7 @@ def load_run(folder: str | Path, warnings: list[str]) -> Run:
         )
     dataset = (cfg.get("dataset") or {}).get("name") or (summary or {}).get("dataset") or "unknown"
     run = Run(folder, str(method), float(ratio), str(dataset), cfg.get("keep"), expected=_expected_episodes(cfg))
-    records = read_episodes(folder, warnings)
+    records = run.records = read_episodes(folder, warnings)
     run.episodes = len(records)
     if records:
         run.episode_ids = frozenset(str(r["episode_id"]) for r in records)

@@ -33,7 +33,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from eval.envs.miniworld import Landmark, MiniWorldVLN, load_miniworld  # noqa: E402
-from tools.collect import display_name, find_run_folders, load_run, method_order, read_episodes, read_yaml  # noqa: E402
+from tools.collect import display_name, find_run_folders, load_run, method_order, read_yaml  # noqa: E402
 from tools.zoo_sanity import goal_landmark  # noqa: E402
 
 OUTCOMES = ("success", "other_object", "stopped_after_reaching", "stopped_short", "walked_past", "searching")
@@ -79,7 +79,7 @@ def run_outcomes(folder: Path, near: float, warnings: list[str]) -> tuple[str, f
     env = _env(cfg)
     episodes = {e.episode_id: e for e in load_miniworld(data["split"], int(data["count"]), data["style"])}
     found = []
-    for rec in read_episodes(folder, warnings):
+    for rec in run.records:
         recorded = rec.get("final_position")
         final = env.replay(episodes[rec["episode_id"]], [] if recorded else rec["actions"])  # starts the episode
         if recorded:
