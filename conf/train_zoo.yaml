@@ -40,6 +40,8 @@ rollout_views: 0.3         # share of DAgger rollouts in which the agent acts on
                            # teacher labels the states an agent seeing few tokens reaches)
 stop_weight: 1.0           # loss weight of the target tokens of chunks that end in STOP (1: the shipped agent's)
 batch_size: 32
+ema: 0.0                   # > 0: DAgger rollouts, held-out checks and the saved weights use an exponential moving
+                           # average of the weights, this decay per update (0: the trained weights, the shipped agent's)
 lm_split: 2                # LM passes per batch: a new pass for calls under 1/lm_split of its longest (the shipped agent's;
                            # ~1.35x faster updates than .inf, one padded pass, with the same losses up to float rounding)
 lr: 2.0e-3

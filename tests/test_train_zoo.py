@@ -37,6 +37,27 @@ def test_fitting_two_calls_makes_the_agent_execute_them():
     assert [m.act(f) for f in frames[:8]] == [1, 1, 2, 3, 3, 3, 1, 0]
 
 
+def test_an_averaged_model_takes_in_the_weights_after_every_update():
+    """`ema` decay d: the first update copies the weights w1, the second gives d * w1 + (1 - d) * w2."""
+    from tools.train_zoo import averaged, optimiser
+
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (5, 112, 112, 3), dtype=np.uint8)
+    ro = Rollout("go to the red box and stop.", frames, [(0, [1, 1, 2, 3]), (4, [0])])
+    m = StreamVLN.from_preset("zoo_miniworld", seed=1)
+    cfg = OmegaConf.create({"batch_size": 2, "lr": 3e-3, "weight_decay": 0.0})
+    ema, optim = averaged(m, 0.75), optimiser(m, cfg, 2)
+    snapshots = []
+    for _ in range(2):
+        fit(m, [ro], 1, cfg, rng, lambda row: None, float("inf"), optim, ema)
+        snapshots.append({k: v.detach().clone().double() for k, v in m.named_parameters()})
+    averaged_now = dict(ema.module.named_parameters())
+    assert any(not torch.equal(snapshots[0][k], snapshots[1][k]) for k in snapshots[0])
+    for k, w1 in snapshots[0].items():
+        torch.testing.assert_close(averaged_now[k].double(), 0.75 * w1 + 0.25 * snapshots[1][k], rtol=0, atol=1e-6)
+    assert averaged(m, 0.0) is None and not ema.module.training
+
+
 def _goal_env():
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
 
@@ -571,6 +592,32 @@ def test_a_curriculum_goes_on_from_the_kept_round_with_each_stages_settings(tmp_
     goal_rollouts, stage2 = datas[1], datas[2]  # stage 1's expert + DAgger rollouts; stage 2's BC data
     assert len(goal_rollouts) == 4 and len(stage2) == (6 if replay else 2)
     assert all(a is b for a, b in zip(stage2, goal_rollouts)) == replay
+
+
+def test_with_ema_the_averaged_weights_act_are_checked_and_saved(tmp_path, monkeypatch):
+    import tools.train_zoo as tz
+
+    checked, ends, real_fit = [], [], tz.fit
+    monkeypatch.setattr(
+        tz,
+        "evaluate",
+        lambda model, workers, eps: (
+            checked.append({k: v.clone() for k, v in model.state_dict().items()})
+            or {"success": 10.0 * len(checked), "spl": 0.0}
+        ),
+    )
+
+    def fit(model, *args, **kwargs):
+        real_fit(model, *args, **kwargs)
+        ends.append({k: v.clone() for k, v in model.state_dict().items()})
+
+    monkeypatch.setattr(tz, "fit", fit)
+    tz.train(_short_run_config(keep="last", ema=0.5, bc_epochs=0.5, dagger_steps=3), tmp_path)
+    saved = tz.StreamVLN.from_pretrained(str(tmp_path), dtype="float32").state_dict()
+    assert len(checked) == 2 and all(torch.equal(saved[k], v) for k, v in checked[-1].items())
+    assert any(not torch.equal(saved[k], v) for k, v in ends[-1].items())  # not the trained weights
+    with pytest.raises(ValueError, match=r"ema must be in \[0, 1\) \(0: off\), got 1.0"):
+        tz.train(_short_run_config(ema=1.0), tmp_path)
 
 
 def test_a_stage_without_updates_only_collects_rollouts_for_the_next(tmp_path, monkeypatch):

@@ -318,9 +318,10 @@ def optimiser(model, cfg, steps: int):
     return opt, torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=steps, pct_start=0.05)
 
 
-def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, optim=None) -> None:
+def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, optim=None, ema=None) -> None:
     """`steps` updates on batches of the call samples in `data` (reshuffled passes), with `optim`
-    (optimiser and schedule, continued across calls) or a fresh `optimiser(model, cfg, steps)`."""
+    (optimiser and schedule, continued across calls) or a fresh `optimiser(model, cfg, steps)`; an
+    `averaged` model `ema` takes in the weights after every update."""
     items = [(ro, t, chunk) for ro in data for t, chunk in ro.calls]
     opt, sched = optim or optimiser(model, cfg, steps)
     model.train()
@@ -340,6 +341,8 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         sched.step()
+        if ema is not None:
+            ema.update_parameters(model)
         log({"loss": loss.item(), "lr": sched.get_last_lr()[0]})
         if step % 50 == 0 or step == steps - 1:
             print(f"  step {step + 1}/{steps} loss {loss.item():.3f} lr {sched.get_last_lr()[0]:.2e}", flush=True)
@@ -401,6 +404,16 @@ def rollout_seed(seed: int, *path: int) -> np.random.SeedSequence:
 def evaluate(model: StreamVLN, workers: Workers, episodes) -> dict:
     """Means (rates x100) of the agent's own rollouts (greedy decoding)."""
     return aggregate(workers.map(model, [("eval", e) for e in episodes]))
+
+
+def averaged(model: StreamVLN, decay: float):
+    """An exponential moving average of `model`'s weights, `w_avg <- decay * w_avg + (1 - decay) * w`
+    per update (the first update copies them; buffers stay the model's), or None for `decay` 0."""
+    if decay == 0.0:
+        return None
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay)).eval()
 
 
 TRAINING_SIZES = ("bc_epochs", "dagger_rounds", "dagger_episodes", "dagger_steps")
@@ -470,6 +483,9 @@ def train(cfg: DictConfig, out: Path) -> dict:
     model.to(device)
     size = model.vision.config.image_size
     stage_cfgs = [stage_config(cfg, stage) for stage in cfg.stages]  # checked before any work
+    decay = float(cfg.get("ema", 0.0))
+    if not 0.0 <= decay < 1.0:
+        raise ValueError(f"ema must be in [0, 1) (0: off), got {decay}")
     logger, step = _logger(cfg, out), [0]
     kept_state: dict = {}  # the weights last saved: a later stage starts from them
     replayed: list[Rollout] = []  # the earlier stages' rollouts, which later stages train on too (`replay`)
@@ -480,15 +496,15 @@ def train(cfg: DictConfig, out: Path) -> dict:
         if logger is not None:
             logger.log(row, step=step[0])
 
-    def checkpoint(index: int, style: str, rounds: list[dict], data: list[Rollout]) -> None:
-        """Record the round; save the weights when they are the ones to keep (`keep`: every round's,
-        or the best held-out SR's so far, ties to the later round)."""
+    def checkpoint(index: int, style: str, rounds: list[dict], data: list[Rollout], policy: StreamVLN) -> None:
+        """Record the round; save `policy`'s weights when they are the ones to keep (`keep`: every
+        round's, or the best held-out SR's so far, ties to the later round)."""
         srs = [r["success"] for r in rounds]
         save = cfg.get("keep", "last") == "last" or srs[-1] >= max(srs)
         if save:
-            save_streamvln(model, out, tower=f"stprune/siglip-{cfg.preset}")
+            save_streamvln(policy, out, tower=f"stprune/siglip-{cfg.preset}")
             kept_state.clear()
-            kept_state.update({k: v.detach().clone() for k, v in model.state_dict().items()})
+            kept_state.update({k: v.detach().clone() for k, v in policy.state_dict().items()})
         kept = len(rounds) - 1 if save else report["stages"][index]["kept_round"]
         samples = sum(len(r.calls) for r in data)
         report["stages"][index:] = [{"style": style, "samples": samples, "eval": rounds, "kept_round": kept}]
@@ -520,13 +536,15 @@ def train(cfg: DictConfig, out: Path) -> dict:
             )
             bc_steps = math.ceil(float(scfg.bc_epochs) * sum(len(r.calls) for r in data) / int(cfg.batch_size))
             rounds_steps = [int(scfg.dagger_steps)] * int(scfg.dagger_rounds)
+            ema = averaged(model, decay)  # the stage's averaged weights (`ema`), or None
+            policy = model if ema is None else ema.module  # what acts, is checked and is saved
             if bc_steps + sum(rounds_steps):  # a stage without updates only collects its rollouts (for `replay`)
                 optim = optimiser(model, cfg, bc_steps + sum(rounds_steps))  # one schedule for the stage
-                fit(model, data, bc_steps, cfg, rng, log, deadline, optim)
+                fit(model, data, bc_steps, cfg, rng, log, deadline, optim, ema)
             skip = int(cfg.get("eval_skip", 0))  # held-out episodes kept apart for the reported evaluations
             held_out = load_miniworld("val_unseen", skip + int(cfg.eval_episodes), stage.style)[skip:]
-            rounds = [evaluate(model, workers, held_out)]  # round 0: behaviour cloning
-            checkpoint(index, stage.style, rounds, data)
+            rounds = [evaluate(policy, workers, held_out)]  # round 0: behaviour cloning
+            checkpoint(index, stage.style, rounds, data, policy)
             collect_s = 0.0  # the last round's rollout time: no round starts that could not train after them
             for r, steps in enumerate(rounds_steps, start=1):
                 if time.time() + collect_s > deadline:
@@ -537,11 +555,11 @@ def train(cfg: DictConfig, out: Path) -> dict:
                     ("rollout", episodes[i], cfg.beta, rollout_seed(cfg.seed, index, r, i), search, model.grid)
                     for i in picks
                 ]
-                data += workers.map(model, tasks)
+                data += workers.map(policy, tasks)
                 collect_s = time.time() - begun
-                fit(model, data, steps, cfg, rng, log, deadline, optim)
-                rounds.append(evaluate(model, workers, held_out))
-                checkpoint(index, stage.style, rounds, data)
+                fit(model, data, steps, cfg, rng, log, deadline, optim, ema)
+                rounds.append(evaluate(policy, workers, held_out))
+                checkpoint(index, stage.style, rounds, data, policy)
             model.load_state_dict(kept_state)  # `keep: best`: the next stage goes on from the kept round
             if cfg.get("replay", False):
                 replayed = data
