@@ -52,7 +52,10 @@ keep: best                 # best: save the best held-out round's weights (ties:
 threads: 2                 # torch threads of the training process
 workers: 2                 # processes for rollouts and held-out checks (one thread each); 1: in this process
 device: cpu                # training device (rollout workers always run on the CPU)
-max_minutes: 85            # wall-clock budget: updates stop at it; no DAgger round starts that could not collect in time
+max_minutes: 85            # this process's wall-clock budget: updates stop at it; no DAgger round starts that could
+                           # not collect in time
+resume: false              # true: go on from the last held-out check of the run in `out` (its resume.pt; same settings,
+                           # up to out, max_minutes, tracker, workers, threads, device)
 tracker: wandb             # wandb (offline) | none
 
 hydra:

@@ -647,3 +647,49 @@ def test_a_stage_without_updates_only_collects_rollouts_for_the_next(tmp_path, m
     assert second["kept_round"] == 1 and len(second["eval"]) == 2
     saved = tz.StreamVLN.from_pretrained(str(tmp_path), dtype="float32").state_dict()
     assert any(not torch.equal(saved[k], v) for k, v in start.items())
+
+
+def test_an_interrupted_run_resumes_from_its_last_check_to_the_same_weights(tmp_path, monkeypatch):
+    """Killed during stage 2's first DAgger round, then `resume: true`: stage 1's rollouts (for `replay`)
+    and stage 2's are collected again, and the run ends as the uninterrupted one did."""
+    import tools.train_zoo as tz
+
+    r2r = {"style": "r2r", "episodes": 2, "success_distance": 3.0, "max_steps": 8}
+    settings = dict(ema=0.5, replay=True, keep="last", dagger_rounds=2, dagger_steps=2)
+    cfg = _short_run_config(stages=[{"style": "goal", "episodes": 2}, r2r], **settings)
+    whole = tz.train(cfg, tmp_path / "whole")
+    weights = tz.StreamVLN.from_pretrained(str(tmp_path / "whole"), dtype="float32").state_dict()
+    assert not (tmp_path / "whole" / "resume.pt").exists()
+
+    real_evaluate, calls = tz.evaluate, []
+
+    def killed(*args):
+        calls.append(1)
+        if len(calls) == 5:  # stage 2, round 1: after its rollouts and updates
+            raise KeyboardInterrupt
+        return real_evaluate(*args)
+
+    monkeypatch.setattr(tz, "evaluate", killed)
+    with pytest.raises(KeyboardInterrupt):
+        tz.train(cfg, tmp_path / "cut")
+    monkeypatch.setattr(tz, "evaluate", real_evaluate)
+    saved = torch.load(tmp_path / "cut" / "resume.pt", weights_only=True)
+    assert (saved["stage"], saved["round"]) == (1, 0)
+    cfg.merge_with({"resume": True, "max_minutes": 60})
+    report = tz.train(cfg, tmp_path / "cut")
+    again = tz.StreamVLN.from_pretrained(str(tmp_path / "cut"), dtype="float32").state_dict()
+    assert all(torch.equal(v, again[k]) for k, v in weights.items())
+    assert report["stages"] == whole["stages"] and [(r["stage"], r["round"]) for r in report["resumed"]] == [(1, 0)]
+    assert not (tmp_path / "cut" / "resume.pt").exists()
+    with pytest.raises(ValueError, match=r"resume=true, but .*resume.pt does not exist"):
+        tz.train(cfg, tmp_path / "cut")
+
+
+def test_resuming_with_other_settings_names_them(tmp_path):
+    import tools.train_zoo as tz
+
+    cfg = _short_run_config(dagger_rounds=0)
+    torch.save({"config": OmegaConf.to_container(cfg)}, tmp_path / "resume.pt")
+    cfg.merge_with({"resume": True, "lr": 1e-3, "workers": 2})
+    with pytest.raises(ValueError, match=r"resume=true: lr=0.001 \(saved 0.002\) differ from the run saved in"):
+        tz.train(cfg, tmp_path)

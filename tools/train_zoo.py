@@ -322,6 +322,8 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
     """`steps` updates on batches of the call samples in `data` (reshuffled passes), with `optim`
     (optimiser and schedule, continued across calls) or a fresh `optimiser(model, cfg, steps)`; an
     `averaged` model `ema` takes in the weights after every update."""
+    if steps <= 0:
+        return
     items = [(ro, t, chunk) for ro in data for t, chunk in ro.calls]
     opt, sched = optim or optimiser(model, cfg, steps)
     model.train()
@@ -416,6 +418,44 @@ def averaged(model: StreamVLN, decay: float):
     return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay)).eval()
 
 
+RESUMABLE = (
+    "resume",
+    "out",
+    "max_minutes",
+    "tracker",
+    "workers",
+    "threads",
+    "device",
+)  # a resumed run may change these
+
+
+def resume_state(cfg: DictConfig, out: Path) -> dict:
+    """What `train` saved in `out/resume.pt` after the run's last held-out check, for `resume: true`;
+    the run's settings must be the saved ones, up to `RESUMABLE`."""
+    path = out / "resume.pt"
+    if not path.exists():
+        raise ValueError(
+            f"resume=true, but {path} does not exist: a run writes it after every held-out check and removes it "
+            "when it ends; run without resume=true to start afresh"
+        )
+    state = torch.load(path, weights_only=True)
+    saved, now = (
+        {k: v for k, v in c.items() if k not in RESUMABLE} for c in (state["config"], OmegaConf.to_container(cfg))
+    )
+    changed = sorted(k for k in saved.keys() | now.keys() if saved.get(k) != now.get(k))
+    if changed:
+        raise ValueError(
+            f"resume=true: {', '.join(f'{k}={now.get(k)!r} (saved {saved.get(k)!r})' for k in changed)} differ from "
+            f"the run saved in {path}; only {', '.join(RESUMABLE)} may change"
+        )
+    return state
+
+
+def dagger_tasks(cfg, episodes: list, picks, index: int, r: int, search: bool, grid: int) -> list[tuple]:
+    """Round `r`'s rollout tasks of stage `index`: the picked training episodes, each with its own seed."""
+    return [("rollout", episodes[i], cfg.beta, rollout_seed(cfg.seed, index, r, i), search, grid) for i in picks]
+
+
 TRAINING_SIZES = ("bc_epochs", "dagger_rounds", "dagger_episodes", "dagger_steps")
 STAGE_SETTINGS = ("success_distance", "max_steps", *TRAINING_SIZES)
 STAGE_KEYS = ("style", "episodes", *STAGE_SETTINGS)
@@ -463,14 +503,17 @@ def recipe_model(cfg: DictConfig, seed: int, vision: dict | None = None) -> Stre
 
 def train(cfg: DictConfig, out: Path) -> dict:
     """Run the curriculum; the checkpoint and `train.json` in `out` are rewritten after every held-out
-    check, so an interrupted run keeps its last evaluated model."""
+    check, with `resume.pt` (removed when the run ends), so an interrupted run keeps its last evaluated
+    model and `resume: true` goes on from that check: it collects the rollouts again (seeded, and by the
+    saved weights that acted), restores weights, optimiser, schedule and generators, and ends with the
+    weights an uninterrupted run would have (on the same device and threads, within `max_minutes`)."""
     from tools.make_tiny_checkpoint import save_streamvln
 
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(int(cfg.threads))
     rng = np.random.default_rng(cfg.seed)
     start = time.time()
-    deadline = start + 60 * float(cfg.max_minutes)
+    deadline = start + 60 * float(cfg.max_minutes)  # this process's budget (a resumed run gets its own)
     device = str(cfg.get("device", "cpu"))
 
     backend = overrides(cfg, "model")
@@ -486,19 +529,30 @@ def train(cfg: DictConfig, out: Path) -> dict:
     decay = float(cfg.get("ema", 0.0))
     if not 0.0 <= decay < 1.0:
         raise ValueError(f"ema must be in [0, 1) (0: off), got {decay}")
+    state = resume_state(cfg, out) if cfg.get("resume", False) else None
     logger, step = _logger(cfg, out), [0]
     kept_state: dict = {}  # the weights last saved: a later stage starts from them
     replayed: list[Rollout] = []  # the earlier stages' rollouts, which later stages train on too (`replay`)
+    trail: dict = {}  # per stage: the weights that acted in each round's rollouts, and its picked episodes
     report = {"stages": [], "config": OmegaConf.to_container(cfg)}
+    spent = 0.0  # minutes of the processes this run resumed from
+    if state is not None:
+        kept_state.update(state["kept"])
+        trail = state["trail"]
+        step[0] = state["step"]
+        spent = state["report"]["minutes"]
+        resumed = {"stage": state["stage"], "round": state["round"], "minutes": spent}
+        report.update(stages=state["report"]["stages"], resumed=[*state["report"].get("resumed", []), resumed])
 
     def log(row: dict) -> None:
         step[0] += 1
         if logger is not None:
             logger.log(row, step=step[0])
 
-    def checkpoint(index: int, style: str, rounds: list[dict], data: list[Rollout], policy: StreamVLN) -> None:
+    def checkpoint(index: int, style: str, rounds: list[dict], data: list[Rollout], policy, live: dict) -> None:
         """Record the round; save `policy`'s weights when they are the ones to keep (`keep`: every
-        round's, or the best held-out SR's so far, ties to the later round)."""
+        round's, or the best held-out SR's so far, ties to the later round); save what resuming needs
+        (`live`: the trained model, its average and optimiser)."""
         srs = [r["success"] for r in rounds]
         save = cfg.get("keep", "last") == "last" or srs[-1] >= max(srs)
         if save:
@@ -508,16 +562,44 @@ def train(cfg: DictConfig, out: Path) -> dict:
         kept = len(rounds) - 1 if save else report["stages"][index]["kept_round"]
         samples = sum(len(r.calls) for r in data)
         report["stages"][index:] = [{"style": style, "samples": samples, "eval": rounds, "kept_round": kept}]
-        report["minutes"] = (time.time() - start) / 60
+        report["minutes"] = spent + (time.time() - start) / 60
         (out / "train.json").write_text(json.dumps(report, indent=2))
         print(
             f"{style}: round {len(rounds) - 1} SR {srs[-1]:.1f}, keeping round {kept} ({report['minutes']:.1f} min)",
             flush=True,
         )
         log({f"{style}/sr": srs[-1], f"{style}/spl": rounds[-1]["spl"]})
+        trail[index]["policies"].append({k: v.detach().clone() for k, v in policy.state_dict().items()})
+        resume = {
+            "stage": index,
+            "round": len(rounds) - 1,
+            "config": OmegaConf.to_container(cfg),
+            "model": live["model"].state_dict(),
+            "ema": None if live["ema"] is None else live["ema"].state_dict(),
+            "optim": None if live["optim"] is None else [part.state_dict() for part in live["optim"]],
+            "rng": rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "step": step[0],
+            "report": report,
+            "kept": kept_state,
+            "trail": trail,
+        }
+        torch.save(resume, out / "resume.pt.tmp")
+        (out / "resume.pt.tmp").replace(out / "resume.pt")  # whole or not at all
+
+    def actor(weights: dict) -> StreamVLN:
+        """A copy of the model with `weights` (the ones that acted in an earlier round's rollouts)."""
+        acting = copy.deepcopy(model)
+        acting.load_state_dict(weights)
+        return acting.eval()
 
     try:
         for index, (stage, scfg) in enumerate(zip(cfg.stages, stage_cfgs)):
+            # rounds this stage had checked before the run was resumed (None: none; inf: all, it ended)
+            done = None if state is None or index > state["stage"] else state["round"]
+            done = math.inf if state is not None and index < state["stage"] else done
+            if done == math.inf and not cfg.get("replay", False):
+                continue  # its rollouts are not needed again
             env = MiniWorldVLN(
                 image_size=size,
                 success_distance=float(scfg.success_distance),
@@ -534,35 +616,59 @@ def train(cfg: DictConfig, out: Path) -> dict:
                     for i, e in enumerate(episodes)
                 ],
             )
+            if done is not None:  # the rollouts of the rounds checked before, by the weights that acted in them
+                past = trail[index]
+                for r, picks in enumerate(past["picks"], start=1):
+                    weights = past["policies"][r - 1]
+                    data += workers.map(
+                        actor(weights), dagger_tasks(cfg, episodes, picks, index, r, search, model.grid)
+                    )
+            if done == math.inf:
+                replayed = data
+                continue
             bc_steps = math.ceil(float(scfg.bc_epochs) * sum(len(r.calls) for r in data) / int(cfg.batch_size))
             rounds_steps = [int(scfg.dagger_steps)] * int(scfg.dagger_rounds)
             ema = averaged(model, decay)  # the stage's averaged weights (`ema`), or None
             policy = model if ema is None else ema.module  # what acts, is checked and is saved
-            if bc_steps + sum(rounds_steps):  # a stage without updates only collects its rollouts (for `replay`)
-                optim = optimiser(model, cfg, bc_steps + sum(rounds_steps))  # one schedule for the stage
-                fit(model, data, bc_steps, cfg, rng, log, deadline, optim, ema)
+            # one schedule for the stage; a stage without updates only collects its rollouts (for `replay`)
+            optim = optimiser(model, cfg, bc_steps + sum(rounds_steps)) if bc_steps + sum(rounds_steps) else None
+            live = {"model": model, "ema": ema, "optim": optim}
             skip = int(cfg.get("eval_skip", 0))  # held-out episodes kept apart for the reported evaluations
             held_out = load_miniworld("val_unseen", skip + int(cfg.eval_episodes), stage.style)[skip:]
-            rounds = [evaluate(policy, workers, held_out)]  # round 0: behaviour cloning
-            checkpoint(index, stage.style, rounds, data, policy)
+            if done is None:
+                trail[index] = {"policies": [], "picks": []}
+                if optim is not None:
+                    fit(model, data, bc_steps, cfg, rng, log, deadline, optim, ema)
+                rounds = [evaluate(policy, workers, held_out)]  # round 0: behaviour cloning
+                checkpoint(index, stage.style, rounds, data, policy, live)
+            else:  # go on from the state after check `done`
+                model.load_state_dict(state["model"])
+                if ema is not None:
+                    ema.load_state_dict(state["ema"])
+                for part, saved in zip(optim or (), state["optim"] or ()):
+                    part.load_state_dict(saved)
+                rng.bit_generator.state = state["rng"]
+                torch.set_rng_state(state["torch_rng"])
+                rounds = report["stages"][index]["eval"]
+                print(f"{stage.style}: resumed after round {done} ({spent:.1f} min before)", flush=True)
             collect_s = 0.0  # the last round's rollout time: no round starts that could not train after them
             for r, steps in enumerate(rounds_steps, start=1):
+                if r <= (done or 0):
+                    continue
                 if time.time() + collect_s > deadline:
                     break
                 begun = time.time()
                 picks = np.sort(rng.choice(len(episodes), min(len(episodes), int(scfg.dagger_episodes)), replace=False))
-                tasks = [
-                    ("rollout", episodes[i], cfg.beta, rollout_seed(cfg.seed, index, r, i), search, model.grid)
-                    for i in picks
-                ]
-                data += workers.map(policy, tasks)
+                trail[index]["picks"].append(picks.tolist())
+                data += workers.map(policy, dagger_tasks(cfg, episodes, picks, index, r, search, model.grid))
                 collect_s = time.time() - begun
                 fit(model, data, steps, cfg, rng, log, deadline, optim, ema)
                 rounds.append(evaluate(policy, workers, held_out))
-                checkpoint(index, stage.style, rounds, data, policy)
+                checkpoint(index, stage.style, rounds, data, policy, live)
             model.load_state_dict(kept_state)  # `keep: best`: the next stage goes on from the kept round
             if cfg.get("replay", False):
                 replayed = data
+        (out / "resume.pt").unlink(missing_ok=True)  # the run ended: nothing to resume
     finally:
         if logger is not None:
             logger.finish()
