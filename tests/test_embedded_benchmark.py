@@ -1,0 +1,57 @@
+import csv
+import json
+
+import pytest
+from rendering import skip_unless_miniworld_renders
+
+from tools.embedded_benchmark import evaluations, main, parse, summaries
+
+
+def test_the_runs_are_unpruned_then_every_pruner_at_every_ratio_into_named_folders(tmp_path):
+    args = parse(["--runs", str(tmp_path), "--checkpoint", "ckpt", "--episodes", "7"])
+    runs = evaluations(args)
+    assert len(runs) == 1 + 10 * 3 and runs[0][0] == "none_r0" and runs[1][0] == "ours_r0.7"
+    names = [name for name, _ in runs]
+    assert len(set(names)) == len(names) and "ours_semantics_only_r0.9" in names
+    for name, command in runs:
+        pruner, ratio = name.rsplit("_r", 1)
+        assert f"pruner={pruner}" in command and f"ratio={ratio}" in command  # hydra names the folder so
+        assert {"model.checkpoint=ckpt", "dataset.count=7", f"out_dir={tmp_path}"} <= set(command)
+        assert ("pruner.layers=[0,1]" in command) == (pruner == "sparsevlm")
+    steps = dict(summaries(args))
+    assert list(steps) == ["table", "failures", "efficiency", "figures"]
+    assert (
+        "pruners=[none,ours,sparsevlm,divprune,vispruner,fastv,visionzip,random,ours_diversity_only,"
+        "ours_semantics_only,ours_merge]" in steps["efficiency"]
+    )
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--pruners", "ours", "divprun"], "unknown --pruners ['divprun']; valid: divprune, fastv, none"),
+        (["--ratios", "0.9", "1.0"], "--ratios must lie in [0, 1), got [0.9, 1.0]"),
+        (["--jobs", "0"], "--jobs must be >= 1, got 0"),
+        (["--episodes", "0"], "--episodes must be >= 1, got 0"),
+    ],
+)
+def test_bad_arguments_name_the_argument_and_the_valid_values(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        parse(argv)
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_benchmark_writes_every_table_and_figure(tmp_path):
+    skip_unless_miniworld_renders()
+    runs, out = tmp_path / "runs", tmp_path / "results"
+    argv = ["--runs", str(runs), "--out", str(out), "--episodes", "1", "--pruners", "ours", "--ratios", "0.9"]
+    assert main(argv) == 0
+    with open(out / "table1.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {(r["method"], r["ratio"]) for r in rows} >= {("none", "0.0"), ("ours", "0.9")}
+    for name in ("table1.md", "failures.md", "efficiency.csv", "fig1a_spl_vs_ratio.png", "fig1b_fps_vs_spl.png"):
+        assert (out / name).stat().st_size > 0, name
+    records = (runs / "ours_r0.9" / "episodes.jsonl").read_text().splitlines()
+    assert len(records) == 1 and json.loads(records[0])["episode_id"]
+    assert (runs / "logs" / "ours_r0.9.log").exists() and (out / "logs" / "efficiency.log").exists()

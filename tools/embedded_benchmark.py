@@ -1,0 +1,123 @@
+"""The embedded benchmark of one checkpoint end to end: Table I (unpruned, then every pruner at every
+ratio, on held-out MiniWorld goal episodes), how each run fails, the efficiency table and Figure 1.
+
+    python tools/embedded_benchmark.py                 # the shipped agent: runs in outputs/embedded, results/embedded
+    python tools/embedded_benchmark.py --checkpoint /work/runs/w1l2 --runs /tmp/t1 --out /tmp/t1/results
+    python tools/embedded_benchmark.py --dry-run        # print the commands
+
+The evaluation runs (`eval/run.py`, one folder `<pruner>_r<ratio>` each under `--runs`) go `--jobs` at a
+time, one thread each (logs in `--runs`/logs); a rerun resumes unfinished runs and finishes finished ones at once
+(`eval/run.py` resumes its folder), so an interrupted benchmark loses at most its runs' last episodes.
+Then `tools/collect.py`, `tools/failures.py`, `profiling/run.py` and `tools/figures.py` write to `--out`.
+Exits non-zero when a step fails (after the others ran: the tables list the runs that are missing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PRUNERS = (
+    "ours",
+    "sparsevlm",
+    "divprune",
+    "vispruner",
+    "fastv",
+    "visionzip",
+    "random",
+    "ours_diversity_only",
+    "ours_semantics_only",
+    "ours_merge",
+)
+RATIOS = (0.7, 0.8, 0.9)
+
+
+def evaluations(args) -> list[tuple[str, list[str]]]:
+    """(run name, command) of every evaluation run: unpruned first, then each pruner at each ratio."""
+    base = [sys.executable, "eval/run.py", f"model.checkpoint={args.checkpoint}", "dataset=miniworld_goal"]
+    base += [f"dataset.count={args.episodes}", "logger=none", f"out_dir={args.runs}"]
+    layers = f"pruner.layers={args.sparsevlm_layers}"
+    runs = [("none_r0", [*base, "pruner=none", "ratio=0"])]
+    for pruner in args.pruners:
+        extra = [layers, "pruner.renumber=false"] if pruner == "sparsevlm" else []
+        runs += [(f"{pruner}_r{r}", [*base, f"pruner={pruner}", f"ratio={r}", *extra]) for r in args.ratios]
+    return runs
+
+
+def summaries(args) -> list[tuple[str, list[str]]]:
+    """(step name, command) of the steps after the evaluation runs."""
+    py, runs, out = sys.executable, str(args.runs), str(args.out)
+    efficiency = [
+        py,
+        "profiling/run.py",
+        f"model.checkpoint={args.checkpoint}",
+        f"pruners=[{','.join(['none', *args.pruners])}]",
+        f"pruner_args.sparsevlm.layers={args.sparsevlm_layers}",
+        "+pruner_args.sparsevlm.renumber=false",
+        "repeats=20",
+        "warmup=2",
+        f"out_dir={out}",
+    ]
+    return [
+        ("table", [py, "tools/collect.py", runs, "--stderr", "--out", out]),
+        ("failures", [py, "tools/failures.py", runs, "--workers", str(args.jobs), "--out", out]),
+        ("efficiency", efficiency),
+        ("figures", [py, "tools/figures.py", f"{out}/table1.csv", "--efficiency", f"{out}/efficiency.csv"]),
+    ]
+
+
+def run(name: str, command: list[str], log: Path, env: dict) -> int:
+    """One command from the repository root, its output to `log`; its exit status."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as f:
+        code = subprocess.run(command, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+    print(f"{name}: {'done' if code == 0 else f'exit {code} (see {log})'}", flush=True)
+    return code
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", default="zoo/streamvln_zoo_miniworld", help="StreamVLN checkpoint folder")
+    parser.add_argument("--runs", type=Path, default=ROOT / "outputs/embedded", help="folder of the run folders")
+    parser.add_argument("--out", type=Path, default=ROOT / "results/embedded", help="folder of tables and figures")
+    parser.add_argument("--episodes", type=int, default=300, help="held-out goal episodes per run (>= 1)")
+    parser.add_argument("--jobs", type=int, default=2, help="evaluation runs at a time, one thread each (>= 1)")
+    parser.add_argument("--pruners", nargs="+", default=list(PRUNERS), help="registry names (conf/pruner)")
+    parser.add_argument("--ratios", nargs="+", type=float, default=list(RATIOS), help="pruning ratios in [0, 1)")
+    parser.add_argument("--sparsevlm-layers", default="[0,1]", help="SparseVLM's layers for this LM (3 layers)")
+    parser.add_argument("--dry-run", action="store_true", help="print the commands and stop")
+    args = parser.parse_args(argv)
+    for key in ("episodes", "jobs"):
+        if getattr(args, key) < 1:
+            parser.error(f"--{key} must be >= 1, got {getattr(args, key)}")
+    if not all(0 <= r < 1 for r in args.ratios):
+        parser.error(f"--ratios must lie in [0, 1), got {args.ratios}")
+    valid = sorted(p.stem for p in (ROOT / "conf/pruner").glob("*.yaml"))
+    unknown = [p for p in args.pruners if p not in valid]
+    if unknown:
+        parser.error(f"unknown --pruners {unknown}; valid: {', '.join(valid)}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    runs, steps = evaluations(args), summaries(args)
+    if args.dry_run:
+        for name, command in [*runs, *steps]:
+            print(f"{name}: {' '.join(command)}")
+        return 0
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": os.environ.get("WANDB_MODE", "disabled")}
+    with ThreadPoolExecutor(args.jobs) as pool:  # the runs are processes; threads only wait on them
+        codes = list(pool.map(lambda job: run(*job, args.runs / "logs" / f"{job[0]}.log", env), runs))
+    env = {**os.environ, "WANDB_MODE": env["WANDB_MODE"]}  # the measurements use the machine's threads
+    codes += [run(name, command, args.out / "logs" / f"{name}.log", env) for name, command in steps]
+    return int(any(codes))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
