@@ -29,7 +29,11 @@ def test_the_runs_are_unpruned_then_every_pruner_at_every_ratio_into_named_folde
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["--pruners", "ours", "divprun"], "unknown --pruners ['divprun']; valid: divprune, fastv, none"),
+        (
+            ["--pruners", "ours", "divprun"],
+            "unknown --pruners ['divprun'] (the unpruned run always comes first); valid: divprune, fastv, ours,",
+        ),
+        (["--pruners", "none"], "unknown --pruners ['none']"),
         (["--ratios", "0.9", "1.0"], "--ratios must lie in [0, 1), got [0.9, 1.0]"),
         (["--jobs", "0"], "--jobs must be >= 1, got 0"),
         (["--episodes", "0"], "--episodes must be >= 1, got 0"),

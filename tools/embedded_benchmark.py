@@ -6,8 +6,8 @@ ratio, on held-out MiniWorld goal episodes), how each run fails, the efficiency 
     python tools/embedded_benchmark.py --dry-run        # print the commands
 
 The evaluation runs (`eval/run.py`, one folder `<pruner>_r<ratio>` each under `--runs`) go `--jobs` at a
-time, one thread each (logs in `--runs`/logs); a rerun resumes unfinished runs and finishes finished ones at once
-(`eval/run.py` resumes its folder), so an interrupted benchmark loses at most its runs' last episodes.
+time, one thread each (logs in `--runs`/logs); a rerun resumes the unfinished runs (`eval/run.py` resumes its
+folder; a finished one ends at once), so an interrupted benchmark loses at most its runs' last episodes.
 Then `tools/collect.py`, `tools/failures.py`, `profiling/run.py` and `tools/figures.py` write to `--out`.
 Exits non-zero when a step fails (after the others ran: the tables list the runs that are missing).
 """
@@ -97,10 +97,10 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
             parser.error(f"--{key} must be >= 1, got {getattr(args, key)}")
     if not all(0 <= r < 1 for r in args.ratios):
         parser.error(f"--ratios must lie in [0, 1), got {args.ratios}")
-    valid = sorted(p.stem for p in (ROOT / "conf/pruner").glob("*.yaml"))
+    valid = sorted(p.stem for p in (ROOT / "conf/pruner").glob("*.yaml") if p.stem != "none")
     unknown = [p for p in args.pruners if p not in valid]
     if unknown:
-        parser.error(f"unknown --pruners {unknown}; valid: {', '.join(valid)}")
+        parser.error(f"unknown --pruners {unknown} (the unpruned run always comes first); valid: {', '.join(valid)}")
     return args
 
 
