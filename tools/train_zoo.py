@@ -596,8 +596,10 @@ def train(cfg: DictConfig, out: Path) -> dict:
     try:
         for index, (stage, scfg) in enumerate(zip(cfg.stages, stage_cfgs)):
             # rounds this stage had checked before the run was resumed (None: none; inf: all, it ended)
-            done = None if state is None or index > state["stage"] else state["round"]
-            done = math.inf if state is not None and index < state["stage"] else done
+            if state is None or index > state["stage"]:
+                done = None
+            else:
+                done = math.inf if index < state["stage"] else state["round"]
             if done == math.inf and not cfg.get("replay", False):
                 continue  # its rollouts are not needed again
             env = MiniWorldVLN(
