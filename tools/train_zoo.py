@@ -418,15 +418,8 @@ def averaged(model: StreamVLN, decay: float):
     return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay)).eval()
 
 
-RESUMABLE = (
-    "resume",
-    "out",
-    "max_minutes",
-    "tracker",
-    "workers",
-    "threads",
-    "device",
-)  # a resumed run may change these
+# the settings a resumed run may change
+RESUMABLE = ("resume", "out", "max_minutes", "tracker", "workers", "threads", "device")
 
 
 def resume_state(cfg: DictConfig, out: Path) -> dict:
@@ -549,16 +542,17 @@ def train(cfg: DictConfig, out: Path) -> dict:
         if logger is not None:
             logger.log(row, step=step[0])
 
-    def checkpoint(index: int, style: str, rounds: list[dict], data: list[Rollout], policy, live: dict) -> None:
+    def checkpoint(index: int, style: str, rounds: list[dict], data: list[Rollout], policy, ema, optim) -> None:
         """Record the round; save `policy`'s weights when they are the ones to keep (`keep`: every
         round's, or the best held-out SR's so far, ties to the later round); save what resuming needs
-        (`live`: the trained model, its average and optimiser)."""
+        (with the trained model, its average `ema` and optimiser `optim`)."""
         srs = [r["success"] for r in rounds]
         save = cfg.get("keep", "last") == "last" or srs[-1] >= max(srs)
+        weights = {k: v.detach().clone() for k, v in policy.state_dict().items()}  # never changed in place
         if save:
             save_streamvln(policy, out, tower=f"stprune/siglip-{cfg.preset}")
             kept_state.clear()
-            kept_state.update({k: v.detach().clone() for k, v in policy.state_dict().items()})
+            kept_state.update(weights)
         kept = len(rounds) - 1 if save else report["stages"][index]["kept_round"]
         samples = sum(len(r.calls) for r in data)
         report["stages"][index:] = [{"style": style, "samples": samples, "eval": rounds, "kept_round": kept}]
@@ -569,14 +563,14 @@ def train(cfg: DictConfig, out: Path) -> dict:
             flush=True,
         )
         log({f"{style}/sr": srs[-1], f"{style}/spl": rounds[-1]["spl"]})
-        trail[index]["policies"].append({k: v.detach().clone() for k, v in policy.state_dict().items()})
+        trail[index]["policies"].append(weights)
         resume = {
             "stage": index,
             "round": len(rounds) - 1,
             "config": OmegaConf.to_container(cfg),
-            "model": live["model"].state_dict(),
-            "ema": None if live["ema"] is None else live["ema"].state_dict(),
-            "optim": None if live["optim"] is None else [part.state_dict() for part in live["optim"]],
+            "model": model.state_dict(),
+            "ema": None if ema is None else ema.state_dict(),
+            "optim": None if optim is None else [part.state_dict() for part in optim],
             "rng": rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
             "step": step[0],
@@ -634,7 +628,6 @@ def train(cfg: DictConfig, out: Path) -> dict:
             policy = model if ema is None else ema.module  # what acts, is checked and is saved
             # one schedule for the stage; a stage without updates only collects its rollouts (for `replay`)
             optim = optimiser(model, cfg, bc_steps + sum(rounds_steps)) if bc_steps + sum(rounds_steps) else None
-            live = {"model": model, "ema": ema, "optim": optim}
             skip = int(cfg.get("eval_skip", 0))  # held-out episodes kept apart for the reported evaluations
             held_out = load_miniworld("val_unseen", skip + int(cfg.eval_episodes), stage.style)[skip:]
             if done is None:
@@ -642,7 +635,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
                 if optim is not None:
                     fit(model, data, bc_steps, cfg, rng, log, deadline, optim, ema)
                 rounds = [evaluate(policy, workers, held_out)]  # round 0: behaviour cloning
-                checkpoint(index, stage.style, rounds, data, policy, live)
+                checkpoint(index, stage.style, rounds, data, policy, ema, optim)
             else:  # go on from the state after check `done`
                 model.load_state_dict(state["model"])
                 if ema is not None:
@@ -666,7 +659,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
                 collect_s = time.time() - begun
                 fit(model, data, steps, cfg, rng, log, deadline, optim, ema)
                 rounds.append(evaluate(policy, workers, held_out))
-                checkpoint(index, stage.style, rounds, data, policy, live)
+                checkpoint(index, stage.style, rounds, data, policy, ema, optim)
             model.load_state_dict(kept_state)  # `keep: best`: the next stage goes on from the kept round
             if cfg.get("replay", False):
                 replayed = data
