@@ -7,8 +7,13 @@ dataset order and writes `summary.json`. A rerun resumes per rank from the merge
 
 from __future__ import annotations
 
+import contextlib
 import json
+import multiprocessing
 import os
+import signal
+import sys
+import threading
 from pathlib import Path
 
 import torch
@@ -45,6 +50,28 @@ def init(world: int, backend: str | None = None) -> bool:
 def barrier() -> None:
     if dist.is_initialized():
         dist.barrier()
+
+
+@contextlib.contextmanager
+def spawn_pool(n: int, initializer=None, initargs: tuple = ()):
+    """A `multiprocessing` pool of `n` spawned processes (fresh interpreters: no forked OpenMP or CUDA
+    state) that does not outlive its parent: while it is open, SIGTERM (`kill`, schedulers) raises
+    `SystemExit` here, so leaving the block terminates the workers as Ctrl-C does; by default a killed
+    parent left them computing their shards to the end."""
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _exit_on_signal) if main else None
+    try:
+        with multiprocessing.get_context("spawn").Pool(n, initializer, initargs) as pool:
+            yield pool
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _exit_on_signal(signum, frame):
+    sys.exit(128 + signum)
 
 
 def merge_shards(folder: Path, order: list[str]) -> RunLog:

@@ -1,10 +1,15 @@
 """Episode sharding and the rank-0 merge of the per-rank records."""
 
 import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
-from eval.distributed import merge_shards, rank_and_world, shard
+from eval.distributed import merge_shards, rank_and_world, shard, spawn_pool
 from eval.records import RunLog
 
 
@@ -40,3 +45,48 @@ def test_merge_keeps_dataset_order_earlier_records_and_removes_shards(tmp_path):
     assert log.records[2]["spl"] == 0.5 and not list(tmp_path.glob("episodes.rank*"))
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert [json.loads(x)["episode_id"] for x in lines] == ["a", "b", "c"]
+
+
+POOL_SCRIPT = """
+import sys, time
+sys.path.insert(0, {root!r})
+from eval.distributed import spawn_pool
+
+def work(_):
+    time.sleep(120)
+
+if __name__ == "__main__":
+    with spawn_pool(2) as pool:
+        pending = pool.map_async(work, range(2))
+        print(" ".join(str(p.pid) for p in pool._pool), flush=True)
+        pending.get()
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
+def test_a_killed_parent_takes_its_spawned_workers_with_it(tmp_path):
+    script = tmp_path / "pool.py"
+    script.write_text(POOL_SCRIPT.format(root=str(Path(__file__).resolve().parents[1])))
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    workers = [int(p) for p in parent.stdout.readline().split()]
+    assert len(workers) == 2 and all(_alive(p) for p in workers)
+    parent.send_signal(signal.SIGTERM)
+    assert parent.wait(timeout=30) == 128 + signal.SIGTERM
+    deadline = time.time() + 20
+    while any(_alive(p) for p in workers) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in workers)  # without the handler they sleep on for 2 minutes
+
+
+def test_spawn_pool_rejects_no_workers():
+    with pytest.raises(ValueError, match="n must be >= 1, got 0"):
+        with spawn_pool(0):
+            pass

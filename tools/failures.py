@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import multiprocessing
 import sys
 from pathlib import Path
 
@@ -32,6 +31,7 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from eval.distributed import spawn_pool  # noqa: E402
 from eval.envs.miniworld import Landmark, MiniWorldVLN, load_miniworld  # noqa: E402
 from tools.collect import display_name, find_run_folders, load_run, method_order, read_yaml  # noqa: E402
 from tools.zoo_sanity import goal_landmark  # noqa: E402
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--workers must be >= 1, got {args.workers}")
     tasks = [(folder, args.near) for folder in folders]
     if args.workers > 1:
-        with multiprocessing.get_context("spawn").Pool(min(args.workers, len(tasks))) as pool:
+        with spawn_pool(min(args.workers, len(tasks))) as pool:
             done = pool.map(_outcomes, tasks)
     else:
         done = [_outcomes(t) for t in tasks]

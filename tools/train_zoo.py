@@ -26,7 +26,6 @@ import contextlib
 import copy
 import json
 import math
-import multiprocessing
 import sys
 import time
 from dataclasses import dataclass, field
@@ -40,6 +39,7 @@ from omegaconf import DictConfig, OmegaConf
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from eval.distributed import spawn_pool  # noqa: E402
 from eval.envs.base import TURN_DEG  # noqa: E402
 from eval.envs.miniworld import MiniWorldVLN, _heading, load_miniworld  # noqa: E402
 from eval.metrics import aggregate  # noqa: E402
@@ -393,8 +393,7 @@ class Workers:
             _start(model, self.env, self.cfg, self.threads)
             return [_work(t) for t in tasks]
         cpu = None if model is None else copy.deepcopy(model).to("cpu")
-        ctx = multiprocessing.get_context("spawn")  # fresh interpreters: no forked OpenMP or CUDA state
-        with ctx.Pool(min(self.n, len(tasks)), _start, (cpu, self.spec, self.cfg, 1)) as pool:
+        with spawn_pool(min(self.n, len(tasks)), _start, (cpu, self.spec, self.cfg, 1)) as pool:
             return pool.map(_work, tasks, chunksize=1)
 
 

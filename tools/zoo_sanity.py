@@ -23,6 +23,7 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from eval.distributed import spawn_pool  # noqa: E402
 from eval.envs.miniworld import Landmark, MiniWorldVLN, _goal_point, load_miniworld  # noqa: E402
 from eval.metrics import aggregate, standard_errors  # noqa: E402
 from eval.run import run_episode  # noqa: E402
@@ -261,9 +262,7 @@ def sanity(
     if n == 1:
         parts = [_records(*args)]
     else:
-        import multiprocessing
-
-        with multiprocessing.get_context("spawn").Pool(n) as pool:
+        with spawn_pool(n) as pool:
             bounds = [episodes * i // n for i in range(n + 1)]  # contiguous shards, in episode order
             parts = pool.map(_shard, [(*args, slice(a, b)) for a, b in zip(bounds, bounds[1:])])
     records = {m: [r for p, _ in parts for r in p[m]] for m in modes}
