@@ -1,15 +1,18 @@
 # python tools/train_zoo.py  (the model-zoo agent; see tools/train_zoo.py)
 preset: zoo_miniworld
-# The defaults train the shipped agent (zoo/streamvln_zoo_miniworld/README.md): 85 min on 2 CPU cores.
+# The defaults train the shipped agent (zoo/streamvln_zoo_miniworld/README.md): 107 min on 2 CPU cores.
 vision:                    # tower shape and input size over the preset's (null: the preset's; +vision.<key>=... adds others)
-  num_hidden_layers: 1     # the preset's 2; 1 keeps the tokens local
+  num_hidden_layers: 2     # the preset's 2 (with model.vision_window, how far a token sees)
+  hidden_size: 128         # the preset's 96
+  intermediate_size: 512   # the preset's 192
   image_size: 168          # input size: image_size // 14 patches a side (168: 12 x 12; the preset's 112: 8 x 8)
 llm:                       # LM shape over the preset's (null: the preset's 128 wide, 256 MLP, 3 layers;
   hidden_size: null        # +llm.<key>=... adds other Qwen2Config fields, e.g. num_attention_heads)
   intermediate_size: null
   num_hidden_layers: null
 model:                     # backend settings over the preset's (null: the preset's)
-  vision_window: 0         # int: tower attention within that many patch rows / columns (0: each patch alone)
+  vision_window: 1         # int: tower attention within that many patch rows / columns (0: each patch alone;
+                           # 1 with 2 layers: a token sees the 5 x 5 patches around it)
   num_history: 2           # memory frames a call (the preset's 4)
 env:                       # MiniWorldVLN settings over its defaults (null: the env's)
   camera_height: null      # m (the env's 1.25)
@@ -18,7 +21,7 @@ init: null                 # a checkpoint folder to fine-tune (with the preset's
 seed: 0
 out: zoo/streamvln_zoo_miniworld
 stages:                    # curriculum, in order: episodes from the train split of each style; an entry may
-  - {style: goal, episodes: 800}   # also set success_distance and max_steps (e.g. r2r: 3.0, 250), bc_epochs,
+  - {style: goal, episodes: 1600}  # also set success_distance and max_steps (e.g. r2r: 3.0, 250), bc_epochs,
                                    # dagger_rounds, dagger_episodes, dagger_steps (0 updates: rollouts only)
 replay: false              # true: a stage also trains on every earlier stage's rollouts (against forgetting)
 chunk: 4                   # expert actions per call (StreamVLN decodes 4)
@@ -29,10 +32,10 @@ teacher_approach: field    # field: the distance field's way to the goal point a
 max_steps: 120             # per training rollout and held-out check (the teacher needs ~26 on goal episodes;
                            # a stage may set its own)
 success_distance: 1.0      # for the held-out checks during training (goal episodes are 3-6 m)
-bc_epochs: 2               # passes over the expert rollouts
-dagger_rounds: 4
+bc_epochs: 1               # passes over the expert rollouts
+dagger_rounds: 3
 dagger_episodes: 300
-dagger_steps: 1000         # updates per DAgger round, on the union of all rollouts so far
+dagger_steps: 850          # updates per DAgger round, on the union of all rollouts so far
 beta: 0.3                  # expert's share of executed actions in DAgger rollouts
 prune_fraction: 0.5        # share of training calls that see only some patches per frame (at their unpruned
 prune_ratios: [0.8, 0.9]   # positions): the goal object's patches, then random ones, at one of these ratios
@@ -52,7 +55,7 @@ keep: best                 # best: save the best held-out round's weights (ties:
 threads: 2                 # torch threads of the training process
 workers: 2                 # processes for rollouts and held-out checks (one thread each); 1: in this process
 device: cpu                # training device (rollout workers always run on the CPU)
-max_minutes: 85            # this process's wall-clock budget: updates stop at it; no DAgger round starts that could
+max_minutes: 150           # this process's wall-clock budget: updates stop at it; no DAgger round starts that could
                            # not collect in time
 resume: false              # true: go on from the last held-out check of the run in `out` (its resume.pt; same settings,
                            # up to out, max_minutes, tracker, workers, threads, device)

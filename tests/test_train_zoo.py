@@ -335,8 +335,8 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
     assert [len(s["eval"]) for s in saved["stages"]] == [2] and saved["stages"] == report["stages"]
     assert saved["config"]["dagger_steps"] == 1
     model = StreamVLN.from_pretrained(str(tmp_path), dtype="float32")
-    assert (model.grid, model.window_size, model.num_history, model.vision.window) == (12, 4, 2, 0)
-    assert model.vision.config.num_hidden_layers == 1
+    assert (model.grid, model.window_size, model.num_history, model.vision.window) == (12, 4, 2, 1)
+    assert (model.vision.config.num_hidden_layers, model.vision.config.hidden_size) == (2, 128)
     assert model.keep_positions is True
     before = {k: v.clone() for k, v in model.state_dict().items()}
     cfg.merge_with({"init": str(tmp_path), "lr": 0.0})  # fine-tune at learning rate 0: the same weights

@@ -12,4 +12,4 @@ mkdir -p "$OUT"
 export PYGLET_HEADLESS=true WANDB_MODE=offline
 WORKERS=$(( $(nproc) > 3 ? $(nproc) - 2 : 1 ))
 python tools/train_zoo.py out="$OUT/zoo" device="$DEVICE" workers="$WORKERS" batch_size=128 lr=4e-3 \
-  dagger_steps=250 max_minutes=8 "$@" 2>&1 | grep -v "num_samples" | tee "$OUT/train_zoo_gpu.log"
+  dagger_steps=213 max_minutes=8 "$@" 2>&1 | grep -v "num_samples" | tee "$OUT/train_zoo_gpu.log"
