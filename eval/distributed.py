@@ -66,8 +66,8 @@ def spawn_pool(n: int, initializer=None, initargs: tuple = ()):
         with multiprocessing.get_context("spawn").Pool(n, initializer, initargs) as pool:
             yield pool
     finally:
-        if main:
-            signal.signal(signal.SIGTERM, previous)
+        if main:  # None: a handler set outside Python, which cannot be put back; the default then
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 def _exit_on_signal(signum, frame):
