@@ -108,6 +108,9 @@ def load_strict(module: nn.Module, state: dict[str, Tensor], source: str, ignore
             f"checkpoint {source}: shape mismatch for {bad[:10]}: "
             + ", ".join(f"{k} {tuple(state[k].shape)} vs model {tuple(own[k].shape)}" for k in bad[:3])
         )
+    # tensors read from a file sit at its offsets, not 64-byte aligned: CPU kernels then take other paths
+    # and the loaded model's outputs drift from the saved one's by float rounding; aligned copies match
+    state = {k: v if v.data_ptr() % 64 == 0 else v.clone() for k, v in state.items()}
     module.load_state_dict(state, strict=False, assign=any(p.is_meta for p in module.parameters()))
 
 

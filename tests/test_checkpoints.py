@@ -54,8 +54,7 @@ def test_round_trip_same_weights_and_actions(ckpt):
     for m in (model, loaded):
         m.reset("go to the door.")
     assert [model.act(f) for f in frames] == [loaded.act(f) for f in frames]
-    # equal weights; the logits are bit-equal on some CPUs, float-rounding apart on others (other kernels)
-    torch.testing.assert_close(model.last_logits, loaded.last_logits, rtol=1e-5, atol=1e-6)
+    assert torch.equal(model.last_logits, loaded.last_logits)
 
 
 def test_keep_positions_is_saved_and_absent_means_false(ckpt, tmp_path):

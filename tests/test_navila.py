@@ -110,8 +110,7 @@ def test_checkpoint_round_trip(tmp_path):
     assert set(keys) == {f"layers.{i}.{p}" for i in (1, 2, 4) for p in ("weight", "bias")}
     loaded = NaVILA.from_pretrained(str(tmp_path), dtype="float32", max_new_tokens=3)
     model.max_new_tokens = 3
-    assert run(model, 4) == run(loaded, 4)  # equal weights; logits bit-equal on some CPUs, not all
-    torch.testing.assert_close(model.last_logits, loaded.last_logits, rtol=1e-5, atol=1e-6)
+    assert run(model, 4) == run(loaded, 4) and torch.equal(model.last_logits, loaded.last_logits)
 
 
 def test_checkpoint_missing_subfolder(tmp_path):
