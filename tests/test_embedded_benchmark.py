@@ -58,4 +58,7 @@ def test_the_benchmark_writes_every_table_and_figure(tmp_path):
         assert (out / name).stat().st_size > 0, name
     records = (runs / "ours_r0.9" / "episodes.jsonl").read_text().splitlines()
     assert len(records) == 1 and json.loads(records[0])["episode_id"]
-    assert (runs / "logs" / "ours_r0.9.log").exists() and (out / "logs" / "efficiency.log").exists()
+    assert (runs / "logs" / "ours_r0.9.log").exists() and (runs / "logs" / "efficiency.log").exists()
+    assert {p.name for p in out.iterdir()} == {
+        f"{stem}.{ext}" for stem in ("table1", "failures", "efficiency") for ext in ("md", "csv", "tex")
+    } - {"failures.tex"} | {f"fig1{x}.{ext}" for x in ("a_spl_vs_ratio", "b_fps_vs_spl") for ext in ("png", "pdf")}

@@ -6,9 +6,10 @@ ratio, on held-out MiniWorld goal episodes), how each run fails, the efficiency 
     python tools/embedded_benchmark.py --dry-run        # print the commands
 
 The evaluation runs (`eval/run.py`, one folder `<pruner>_r<ratio>` each under `--runs`) go `--jobs` at a
-time, one thread each (logs in `--runs`/logs); a rerun resumes the unfinished runs (`eval/run.py` resumes its
-folder; a finished one ends at once), so an interrupted benchmark loses at most its runs' last episodes.
-Then `tools/collect.py`, `tools/failures.py`, `profiling/run.py` and `tools/figures.py` write to `--out`.
+time, one thread each; a rerun resumes the unfinished runs (`eval/run.py` resumes its folder; a finished one
+ends at once), so an interrupted benchmark loses at most its runs' last episodes. Then `tools/collect.py`,
+`tools/failures.py`, `profiling/run.py` and `tools/figures.py` write to `--out` (tables and figures only;
+every step's log goes to `--runs`/logs).
 Exits non-zero when a step fails (after the others ran: the tables list the runs that are missing).
 """
 
@@ -62,6 +63,7 @@ def summaries(args) -> list[tuple[str, list[str]]]:
         "repeats=20",
         "warmup=2",
         f"out_dir={out}",
+        f"hydra.run.dir={runs}/profile",  # Hydra's own files stay out of the results folder
     ]
     return [
         ("table", [py, "tools/collect.py", runs, "--stderr", "--out", out]),
@@ -115,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     with ThreadPoolExecutor(args.jobs) as pool:  # the runs are processes; threads only wait on them
         codes = list(pool.map(lambda job: run(*job, args.runs / "logs" / f"{job[0]}.log", env), runs))
     env = {**os.environ, "WANDB_MODE": env["WANDB_MODE"]}  # the measurements use the machine's threads
-    codes += [run(name, command, args.out / "logs" / f"{name}.log", env) for name, command in steps]
+    codes += [run(name, command, args.runs / "logs" / f"{name}.log", env) for name, command in steps]
     return int(any(codes))
 
 
