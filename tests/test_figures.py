@@ -77,6 +77,20 @@ def test_bubble_labels_go_where_they_overlap_no_bubble_and_no_other_label():
     assert boxes[3].y0 > ax.transData.transform((1.0, 1.0))[1]  # a free bubble: above
 
 
+def test_crowded_bubble_labels_move_further_out_and_stay_apart_and_inside_the_axes():
+    fig = figures.Figure(figsize=figures.FIGSIZE, dpi=72, layout="constrained")
+    ax = fig.subplots()
+    ax.set_xlim(0, 10)
+    ax.set_ylim(0, 10)
+    bubbles = [(5.0 + 0.1 * i, 5.0, 12.0, f"method {i} -1.0 ms") for i in range(7)]
+    boxes = figures.label_bubbles(fig, ax, bubbles)
+    assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1 :])
+    inside = ax.get_window_extent()
+    assert all(inside.x0 <= b.x0 and b.x1 <= inside.x1 and inside.y0 <= b.y0 and b.y1 <= inside.y1 for b in boxes)
+    lines = [n for n in ax.texts if getattr(n, "arrow_patch", None) is not None]
+    assert len(ax.texts) == 7 and 3 <= len(lines) < 7  # the first four sides are free, the rest further out
+
+
 def test_figure_input_errors(tmp_path):
     table = write_table(tmp_path / "table1.csv", SPL)
     rows = figures.read_table(table)

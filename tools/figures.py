@@ -23,6 +23,7 @@ import matplotlib
 matplotlib.use("Agg")
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.text import Text  # noqa: E402
 from matplotlib.transforms import Bbox  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -180,35 +181,59 @@ def figure_b(
 
 
 SIDES = ((0, 1, "center", "bottom"), (0, -1, "center", "top"), (1, 0, "left", "center"), (-1, 0, "right", "center"))
+CORNERS = ((1, 1, "left", "bottom"), (-1, 1, "right", "bottom"), (1, -1, "left", "top"), (-1, -1, "right", "top"))
+RINGS = 4  # label distances tried: next to the bubble, then 1..3 steps of RING_STEP points further out
+RING_STEP = 14.0
 
 
 def label_bubbles(fig: Figure, ax, bubbles: list[tuple[float, float, float, str]]) -> list[Bbox]:
     """Write each bubble's label `(x, y, radius in points, text)` just above, below, right or left of it: the
-    first side whose label overlaps no bubble and no earlier label (above when none is free). Returns the
-    labels' display boxes, in order."""
+    first side whose label overlaps no bubble and no earlier label and stays inside the axes; when none is
+    free, the same sides and the corners further out, with a line to the bubble (above when nothing is free).
+    Returns the labels' display boxes, in order."""
     FigureCanvasAgg(fig).draw()  # settles the layout, so that data -> display positions hold
     renderer = fig.canvas.get_renderer()
     scale = fig.dpi / 72  # points -> pixels
+    inside = ax.get_window_extent(renderer)
     taken = []
     for x, y, radius, _ in bubbles:
         cx, cy = ax.transData.transform((x, y))
         taken.append(
             Bbox.from_extents(cx - radius * scale, cy - radius * scale, cx + radius * scale, cy + radius * scale)
         )
+    places = [(0, side) for side in SIDES] + [(ring, side) for ring in range(1, RINGS) for side in SIDES + CORNERS]
     for x, y, radius, text in bubbles:
-        gap = radius + 2
-        notes = [
-            ax.annotate(
-                text, (x, y), xytext=(dx * gap, dy * gap), textcoords="offset points", ha=ha, va=va, fontsize="x-small"
+        for ring, (dx, dy, ha, va) in places:
+            gap = radius + 2 + ring * RING_STEP
+            line = {"arrowprops": {"arrowstyle": "-", "color": "grey", "lw": 0.5}} if ring else {}
+            note = ax.annotate(
+                text,
+                (x, y),
+                xytext=(dx * gap, dy * gap),
+                textcoords="offset points",
+                ha=ha,
+                va=va,
+                fontsize="x-small",
+                **line,
             )
-            for dx, dy, ha, va in SIDES
-        ]
-        boxes = [n.get_window_extent(renderer) for n in notes]
-        pick = next((k for k, b in enumerate(boxes) if not any(b.overlaps(t) for t in taken)), 0)
-        for k, note in enumerate(notes):
-            if k != pick:
-                note.remove()
-        taken.append(boxes[pick])
+            note.update_positions(renderer)
+            box = Text.get_window_extent(note, renderer)  # the text alone, not its line
+            fits = inside.x0 <= box.x0 and box.x1 <= inside.x1 and inside.y0 <= box.y0 and box.y1 <= inside.y1
+            if fits and not any(box.overlaps(t) for t in taken):
+                break
+            note.remove()
+        else:
+            note = ax.annotate(
+                text,
+                (x, y),
+                xytext=(0, radius + 2),
+                textcoords="offset points",
+                ha="center",
+                va="bottom",
+                fontsize="x-small",
+            )
+            box = note.get_window_extent(renderer)
+        taken.append(box)
     return taken[len(bubbles) :]  # the labels' boxes, after the bubbles'
 
 
