@@ -19,7 +19,8 @@ def test_the_runs_are_unpruned_then_every_pruner_at_every_ratio_into_named_folde
         assert {"model.checkpoint=ckpt", "dataset.count=7", f"out_dir={tmp_path}"} <= set(command)
         assert ("pruner.layers=[0,1]" in command) == (pruner == "sparsevlm")
     steps = dict(summaries(args))
-    assert list(steps) == ["table", "failures", "efficiency", "figures"]
+    assert list(steps) == ["table", "failures", "coverage", "efficiency", "figures"]
+    assert {"--paths", f"{tmp_path}/none_r0", "--episodes", "7"} <= set(steps["coverage"])
     assert (
         "pruners=[none,ours,sparsevlm,divprune,vispruner,fastv,visionzip,random,ours_diversity_only,"
         "ours_semantics_only,ours_merge]" in steps["efficiency"]
@@ -61,4 +62,6 @@ def test_the_benchmark_writes_every_table_and_figure(tmp_path):
     assert (runs / "logs" / "ours_r0.9.log").exists() and (runs / "logs" / "efficiency.log").exists()
     assert {p.name for p in out.iterdir()} == {
         f"{stem}.{ext}" for stem in ("table1", "failures", "efficiency") for ext in ("md", "csv", "tex")
-    } - {"failures.tex"} | {f"fig1{x}.{ext}" for x in ("a_spl_vs_ratio", "b_fps_vs_spl") for ext in ("png", "pdf")}
+    } - {"failures.tex"} | {"goal_coverage.md"} | {
+        f"fig1{x}.{ext}" for x in ("a_spl_vs_ratio", "b_fps_vs_spl") for ext in ("png", "pdf")
+    }

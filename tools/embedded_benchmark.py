@@ -5,11 +5,11 @@ ratio, on held-out MiniWorld goal episodes), how each run fails, the efficiency 
     python tools/embedded_benchmark.py --checkpoint /work/runs/w1l2 --runs /tmp/t1 --out /tmp/t1/results
     python tools/embedded_benchmark.py --dry-run        # print the commands
 
-The evaluation runs (`eval/run.py`, one folder `<pruner>_r<ratio>` each under `--runs`) go `--jobs` at a
-time, one thread each; a rerun resumes the unfinished runs (`eval/run.py` resumes its folder; a finished one
-ends at once), so an interrupted benchmark loses at most its runs' last episodes. Then `tools/collect.py`,
-`tools/failures.py`, `profiling/run.py` and `tools/figures.py` write to `--out` (tables and figures only;
-every step's log goes to `--runs`/logs).
+The evaluation runs (`eval/run.py`, one folder `<pruner>_r<ratio>` each under `--runs`) go `--jobs` at a time,
+one thread each; a rerun resumes the unfinished runs (`eval/run.py` resumes its folder; a finished one ends at
+once), so an interrupted benchmark loses at most its runs' last episodes. Then `tools/collect.py`,
+`tools/failures.py`, `tools/goal_coverage.py`, `profiling/run.py` and `tools/figures.py` write to `--out`
+(tables and figures only; every step's log goes to `--runs`/logs).
 Exits non-zero when a step fails (after the others ran: the tables list the runs that are missing).
 """
 
@@ -65,9 +65,12 @@ def summaries(args) -> list[tuple[str, list[str]]]:
         f"out_dir={out}",
         f"hydra.run.dir={runs}/profile",  # Hydra's own files stay out of the results folder
     ]
+    coverage = [py, "tools/goal_coverage.py", str(args.checkpoint), "--episodes", str(args.episodes)]
+    coverage += ["--paths", f"{runs}/none_r0", "--pruners", *args.pruners, "--out", f"{out}/goal_coverage.md"]
     return [
         ("table", [py, "tools/collect.py", runs, "--stderr", "--out", out]),
         ("failures", [py, "tools/failures.py", runs, "--workers", str(args.jobs), "--out", out]),
+        ("coverage", coverage),
         ("efficiency", efficiency),
         ("figures", [py, "tools/figures.py", f"{out}/table1.csv", "--efficiency", f"{out}/efficiency.csv"]),
     ]

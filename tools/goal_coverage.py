@@ -7,8 +7,9 @@ episodes: a pruner that selects before the LM can only help the agent find the g
 Frames: each episode's start frame and, with `--paths` (a run folder of `eval/run.py`), every `--every`-th
 frame along that run's own paths (its recorded actions replayed). The goal's patches are those that change
 when the frame is rendered without the goal object (`tools/zoo_sanity.py`'s oracle); frames without any are
-left out. Per pruner and ratio: the mean share of the goal's patches kept (%), the share of frames with at
-least one kept (%), and the frames counted. Prints a markdown table; `--out` also writes it to a file.
+left out, and so are pruners that select inside the LM. Per pruner and ratio: the mean share of the goal's
+patches kept (%), the share of frames with at least one kept (%), and the frames counted. Prints a markdown
+table; `--out` also writes it to a file.
 """
 
 from __future__ import annotations
@@ -144,7 +145,11 @@ def main(argv: list[str] | None = None) -> None:
     model = StreamVLN.from_pretrained(args.checkpoint, dtype="float32")
     env = MiniWorldVLN(image_size=model.vision.config.image_size, success_distance=1.0, max_steps=120)
     frames = goal_frames(env, episodes, model.grid, actions, args.every)
-    results = {(n, r): coverage(model, build_pruner(n, ratio=r), frames) for n in args.pruners for r in args.ratios}
+    pruners = {(n, r): build_pruner(n, ratio=r) for n in args.pruners for r in args.ratios}
+    inside = sorted({n for (n, _), p in pruners.items() if isinstance(p, LLMPruner)})
+    if inside:
+        print(f"left out (they select inside the LM): {', '.join(inside)}", file=sys.stderr)
+    results = {key: coverage(model, p, frames) for key, p in pruners.items() if not isinstance(p, LLMPruner)}
     text = table(results)
     print(text)
     if args.out is not None:
