@@ -20,7 +20,7 @@ def test_the_runs_are_unpruned_then_every_pruner_at_every_ratio_into_named_folde
         assert ("pruner.layers=[0,1]" in command) == (pruner == "sparsevlm")
     steps = dict(summaries(args))
     assert list(steps) == ["table", "failures", "coverage", "efficiency", "figures"]
-    assert {"--paths", f"{tmp_path}/none_r0", "--episodes", "7"} <= set(steps["coverage"])
+    assert {"--paths", f"{tmp_path}/none_r0", "--episodes", "7", "0.8"} <= set(steps["coverage"])
     assert (
         "pruners=[none,ours,sparsevlm,divprune,vispruner,fastv,visionzip,random,ours_diversity_only,"
         "ours_semantics_only,ours_merge]" in steps["efficiency"]

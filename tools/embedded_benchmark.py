@@ -66,7 +66,8 @@ def summaries(args) -> list[tuple[str, list[str]]]:
         f"hydra.run.dir={runs}/profile",  # Hydra's own files stay out of the results folder
     ]
     coverage = [py, "tools/goal_coverage.py", str(args.checkpoint), "--episodes", str(args.episodes)]
-    coverage += ["--paths", f"{runs}/none_r0", "--pruners", *args.pruners, "--out", f"{out}/goal_coverage.md"]
+    coverage += ["--paths", f"{runs}/none_r0", "--pruners", *args.pruners, "--ratios", *map(str, args.ratios)]
+    coverage += ["--out", f"{out}/goal_coverage.md"]
     return [
         ("table", [py, "tools/collect.py", runs, "--stderr", "--out", out]),
         ("failures", [py, "tools/failures.py", runs, "--workers", str(args.jobs), "--out", out]),

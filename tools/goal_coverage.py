@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--every", type=int, default=3, help="path frames: after every n-th step")
     ap.add_argument("--pruners", nargs="+", default=list(PRUNERS), help="registry names (conf/pruner)")
     ap.add_argument("--ratios", nargs="+", type=float, default=[0.7, 0.9], help="pruning ratios in [0, 1)")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--out", type=Path, default=None, help="also write the table here")
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.path_episodes < 0:
