@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -124,24 +125,33 @@ def run_episode(agent, env, episode: Episode) -> dict:
     }
 
 
+def source_commit(root: Path) -> str:
+    """The git commit of the code in `root` (`-dirty` with uncommitted changes to tracked files); in an export
+    made by `git archive` (no `.git`), the commit that `.git_archival.txt` was filled in with; else `unknown`."""
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+        status = ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"]
+        dirty = bool(subprocess.run(status, capture_output=True, text=True, timeout=10).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = "", False
+    if commit:
+        return commit + ("-dirty" if dirty else "")
+    archival = root / ".git_archival.txt"
+    if archival.exists():
+        for line in archival.read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "node" and re.fullmatch(r"[0-9a-f]{40}", value.strip()):
+                return value.strip()
+    return "unknown"
+
+
 def run_info(device: str) -> dict:
     """What a result needs to be reproduced: versions, git commit, device and attention backend."""
     import transformers
 
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10
-        ).stdout.strip()
-        dirty = bool(
-            subprocess.run(
-                ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                capture_output=True,
-                text=True,
-                timeout=10,
-            ).stdout.strip()
-        )
-    except (OSError, subprocess.SubprocessError):
-        commit, dirty = "", False
+    commit = source_commit(ROOT)
     dev = torch.device(device)
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else (platform.processor() or platform.machine())
     return {
@@ -151,7 +161,7 @@ def run_info(device: str) -> dict:
             "numpy": np.__version__,
             "python": platform.python_version(),
         },
-        "git_commit": (commit or "unknown") + ("-dirty" if dirty else ""),
+        "git_commit": commit,
         "device": f"{dev.type}: {name}",
         "attention": "sdpa (eager in the layer an attention-reading pruner uses)",
     }

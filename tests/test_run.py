@@ -1,6 +1,7 @@
 """The Hydra app: composed configs, resume, sweeps with a failing job, clear errors for bad options."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -219,3 +220,14 @@ def test_null_backend_settings_take_the_checkpoints_or_presets_own(tmp_path):
     assert (from_ckpt.spatial_pool, zoo.spatial_pool, tiny.spatial_pool) == ("none", "none", "bilinear")
     assert (from_ckpt.window_size, zoo.window_size, tiny.window_size) == (4, 4, 32)
     assert build_agent(config("model.spatial_pool=none", "pruner=none")).spatial_pool == "none"
+
+
+def test_the_source_commit_comes_from_git_or_from_an_archive_export(tmp_path):
+    from eval.run import ROOT, source_commit
+
+    assert re.fullmatch(r"[0-9a-f]{40}(-dirty)?", source_commit(ROOT))
+    assert source_commit(tmp_path) == "unknown"  # neither a repository nor an export
+    (tmp_path / ".git_archival.txt").write_text("node: $Format:%H$\n")  # not filled in: not from git archive
+    assert source_commit(tmp_path) == "unknown"
+    (tmp_path / ".git_archival.txt").write_text("node: " + "ab12" * 10 + "\n")
+    assert source_commit(tmp_path) == "ab12" * 10
