@@ -202,37 +202,33 @@ def label_bubbles(fig: Figure, ax, bubbles: list[tuple[float, float, float, str]
             Bbox.from_extents(cx - radius * scale, cy - radius * scale, cx + radius * scale, cy + radius * scale)
         )
     places = [(0, side) for side in SIDES] + [(ring, side) for ring in range(1, RINGS) for side in SIDES + CORNERS]
-    for x, y, radius, text in bubbles:
-        for ring, (dx, dy, ha, va) in places:
-            gap = radius + 2 + ring * RING_STEP
-            line = {"arrowprops": {"arrowstyle": "-", "color": "grey", "lw": 0.5}} if ring else {}
-            note = ax.annotate(
-                text,
-                (x, y),
-                xytext=(dx * gap, dy * gap),
-                textcoords="offset points",
-                ha=ha,
-                va=va,
-                fontsize="x-small",
-                **line,
-            )
-            note.update_positions(renderer)
-            box = Text.get_window_extent(note, renderer)  # the text alone, not its line
+
+    def place(x: float, y: float, radius: float, text: str, ring: int, side: tuple) -> tuple:
+        dx, dy, ha, va = side
+        gap = radius + 2 + ring * RING_STEP
+        line = {"arrowprops": {"arrowstyle": "-", "color": "grey", "lw": 0.5}} if ring else {}
+        note = ax.annotate(
+            text,
+            (x, y),
+            xytext=(dx * gap, dy * gap),
+            textcoords="offset points",
+            ha=ha,
+            va=va,
+            fontsize="x-small",
+            **line,
+        )
+        note.update_positions(renderer)
+        return note, Text.get_window_extent(note, renderer)  # the text alone, not its line
+
+    for bubble in bubbles:
+        for ring, side in places:
+            note, box = place(*bubble, ring, side)
             fits = inside.x0 <= box.x0 and box.x1 <= inside.x1 and inside.y0 <= box.y0 and box.y1 <= inside.y1
             if fits and not any(box.overlaps(t) for t in taken):
                 break
             note.remove()
         else:
-            note = ax.annotate(
-                text,
-                (x, y),
-                xytext=(0, radius + 2),
-                textcoords="offset points",
-                ha="center",
-                va="bottom",
-                fontsize="x-small",
-            )
-            box = note.get_window_extent(renderer)
+            note, box = place(*bubble, *places[0])  # nothing is free: above
         taken.append(box)
     return taken[len(bubbles) :]  # the labels' boxes, after the bubbles'
 

@@ -7,7 +7,8 @@ episodes: a pruner that selects before the LM can only help the agent find the g
 Frames: each episode's start frame and, with `--paths` (a run folder of `eval/run.py`), every `--every`-th
 frame along that run's own paths (its recorded actions replayed). The goal's patches are those that change
 when the frame is rendered without the goal object (`tools/zoo_sanity.py`'s oracle); frames without any are
-left out, and so are pruners that select inside the LM. Per pruner and ratio: the mean share of the goal's
+left out, and so are pruners that select inside the LM. Pruners have their `conf/pruner` settings, as in
+`eval/run.py`. Per pruner and ratio: the mean share of the goal's
 patches kept (%), the share of frames with at least one kept (%), and the frames counted. Prints a markdown
 table; `--out` also writes it to a file.
 """
@@ -28,6 +29,7 @@ if __package__ in (None, ""):
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
 from models.streamvln import StreamVLN  # noqa: E402
 from pruners import LLMPruner, Pruner, build_pruner  # noqa: E402
+from tools.visualize_tokens import make_pruner  # noqa: E402
 from tools.zoo_sanity import GoalRemoved, patch_change  # noqa: E402
 
 KINDS = ("start", "path")
@@ -145,11 +147,11 @@ def main(argv: list[str] | None = None) -> None:
     model = StreamVLN.from_pretrained(args.checkpoint, dtype="float32")
     env = MiniWorldVLN(image_size=model.vision.config.image_size, success_distance=1.0, max_steps=120)
     frames = goal_frames(env, episodes, model.grid, actions, args.every)
-    pruners = {(n, r): build_pruner(n, ratio=r) for n in args.pruners for r in args.ratios}
-    inside = sorted({n for (n, _), p in pruners.items() if isinstance(p, LLMPruner)})
+    inside = [n for n in args.pruners if isinstance(build_pruner(n), LLMPruner)]
     if inside:
         print(f"left out (they select inside the LM): {', '.join(inside)}", file=sys.stderr)
-    results = {key: coverage(model, p, frames) for key, p in pruners.items() if not isinstance(p, LLMPruner)}
+    pruners = {(n, r): make_pruner(n, r) for n in args.pruners if n not in inside for r in args.ratios}
+    results = {key: coverage(model, p, frames) for key, p in pruners.items()}
     text = table(results)
     print(text)
     if args.out is not None:
