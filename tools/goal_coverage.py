@@ -8,9 +8,8 @@ Frames: each episode's start frame and, with `--paths` (a run folder of `eval/ru
 frame along that run's own paths (its recorded actions replayed). The goal's patches are those that change
 when the frame is rendered without the goal object (`tools/zoo_sanity.py`'s oracle); frames without any are
 left out, and so are pruners that select inside the LM. Pruners have their `conf/pruner` settings, as in
-`eval/run.py`. Per pruner and ratio: the mean share of the goal's
-patches kept (%), the share of frames with at least one kept (%), and the frames counted. Prints a markdown
-table; `--out` also writes it to a file.
+`eval/run.py`. Per pruner and ratio: the mean share of the goal's patches kept (%), the share of frames with
+at least one kept (%), and the frames counted. Prints a markdown table; `--out` also writes it to a file.
 """
 
 from __future__ import annotations
