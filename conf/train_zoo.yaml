@@ -1,6 +1,9 @@
 # python tools/train_zoo.py  (the model-zoo agent; see tools/train_zoo.py)
 preset: zoo_miniworld
 # The defaults train the shipped agent (zoo/streamvln_zoo_miniworld/README.md): 107 min on 2 CPU cores.
+defaults:
+  - override hydra/job_logging: stdout   # progress goes to stdout; no empty train_zoo.log in `out`
+  - _self_
 vision:                    # tower shape and input size over the preset's (null: the preset's; +vision.<key>=... adds others)
   num_hidden_layers: 2     # the preset's 2 (with model.vision_window, how far a token sees)
   hidden_size: 128         # the preset's 96

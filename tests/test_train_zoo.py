@@ -322,7 +322,7 @@ def _short_run_config(**settings):
             **settings,
         }
     )
-    del cfg["hydra"]
+    del cfg["hydra"], cfg["defaults"]  # Hydra takes both out of the config it composes
     return cfg
 
 
