@@ -1,6 +1,6 @@
 # python tools/train_zoo.py  (the model-zoo agent; see tools/train_zoo.py)
 preset: zoo_miniworld
-# The defaults train the shipped agent (zoo/streamvln_zoo_miniworld/README.md): 107 min on 2 CPU cores.
+# The defaults train the shipped agent (zoo/streamvln_zoo_miniworld/README.md): 103-107 min on 2 CPU cores.
 defaults:
   - override hydra/job_logging: stdout   # progress goes to stdout; no empty train_zoo.log in `out`
   - _self_
