@@ -326,6 +326,19 @@ def _short_run_config(**settings):
     return cfg
 
 
+def test_the_composed_trainer_config_logs_to_stdout_only_and_is_the_file_without_hydras_keys():
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(train_zoo.ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="train_zoo", return_hydra_config=True)
+    assert list(cfg.hydra.job_logging.handlers) == ["console"]  # no train_zoo.log in `out`
+    task = OmegaConf.to_container(cfg)
+    del task["hydra"]
+    raw = OmegaConf.to_container(OmegaConf.load("conf/train_zoo.yaml"))
+    del raw["hydra"], raw["defaults"]
+    assert task == raw  # what `_short_run_config` starts from
+
+
 def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
     from tools.train_zoo import train
 
