@@ -301,10 +301,17 @@ def test_stop_weight_weighs_the_tokens_of_chunks_that_end_in_stop():
         batch_loss(m, items, stop_weight=0.0)
 
 
+def _recipe_file():
+    """conf/train_zoo.yaml without Hydra's keys, which Hydra takes out of the config it composes."""
+    cfg = OmegaConf.load("conf/train_zoo.yaml")
+    del cfg["hydra"], cfg["defaults"]
+    return cfg
+
+
 def _short_run_config(**settings):
     """conf/train_zoo.yaml shrunk to a run of seconds: behaviour cloning and one DAgger round."""
     _goal_env()  # skips without MiniWorld rendering
-    cfg = OmegaConf.load("conf/train_zoo.yaml")
+    cfg = _recipe_file()
     cfg.merge_with(
         {
             "stages": [{"style": "goal", "episodes": 3}],
@@ -322,7 +329,6 @@ def _short_run_config(**settings):
             **settings,
         }
     )
-    del cfg["hydra"], cfg["defaults"]  # Hydra takes both out of the config it composes
     return cfg
 
 
@@ -334,9 +340,7 @@ def test_the_composed_trainer_config_logs_to_stdout_only_and_is_the_file_without
     assert list(cfg.hydra.job_logging.handlers) == ["console"]  # no train_zoo.log in `out`
     task = OmegaConf.to_container(cfg)
     del task["hydra"]
-    raw = OmegaConf.to_container(OmegaConf.load("conf/train_zoo.yaml"))
-    del raw["hydra"], raw["defaults"]
-    assert task == raw  # what `_short_run_config` starts from
+    assert task == OmegaConf.to_container(_recipe_file())  # what `_short_run_config` starts from
 
 
 def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
