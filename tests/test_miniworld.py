@@ -1,6 +1,10 @@
 """Embedded MiniWorld benchmark: deterministic episodes in the VLN-CE schema, geodesics, the expert."""
 
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -254,3 +258,29 @@ def test_the_texture_loader_uploads_the_image_rows_with_mipmaps():
     got = np.frombuffer(bytes(buf), np.uint8).reshape(height, width, 3)
     np.testing.assert_array_equal(got, texture_rows(path)[..., :3])
     assert level.value == gl.GL_LINEAR_MIPMAP_LINEAR
+
+
+_FRAMES = """
+import hashlib
+import numpy as np
+from eval.envs.miniworld import MiniWorldVLN, load_miniworld
+env = MiniWorldVLN(image_size=48)
+frames = [env.reset(load_miniworld("val_unseen", 1)[0])] + [env.step(a) for a in (1, 2, 1, 3)]
+import pyglet.gl.lib  # imported by the env
+print(pyglet.gl.lib._debug_gl, hashlib.md5(np.stack(frames).tobytes()).hexdigest())
+"""
+
+
+def test_gl_error_checks_are_off_unless_asked_for_and_the_frames_stay_the_same():
+    skip_unless_miniworld_renders()
+    root = Path(__file__).resolve().parents[1]
+    runs = {}
+    for asked in (None, "true"):
+        env = {k: v for k, v in os.environ.items() if k != "PYGLET_DEBUG_GL"}
+        env.update({} if asked is None else {"PYGLET_DEBUG_GL": asked})
+        out = subprocess.run([sys.executable, "-c", _FRAMES], cwd=root, env=env, capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        flag, digest = out.stdout.split()[-2:]
+        runs[asked] = (flag, digest)
+    assert runs[None][0] == "False" and runs["true"][0] == "True"
+    assert runs[None][1] == runs["true"][1]

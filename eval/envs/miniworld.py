@@ -87,6 +87,8 @@ def _miniworld():
         import pyglet
 
         pyglet.options["headless"] = True
+        if "PYGLET_DEBUG_GL" not in os.environ:  # no glGetError after every GL call: same frames, ~10 % faster
+            pyglet.options["debug_gl"] = False
         import miniworld.entity as entity
         import miniworld.miniworld as mw
         import miniworld.opengl as opengl
