@@ -351,6 +351,9 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
     saved = json.loads((tmp_path / "train.json").read_text())
     assert [len(s["eval"]) for s in saved["stages"]] == [2] and saved["stages"] == report["stages"]
     assert saved["config"]["dagger_steps"] == 1
+    phases = saved["phase_minutes"]  # where the run's time went
+    assert list(phases) == ["rollouts", "updates", "checks"] and all(v > 0 for v in phases.values())
+    assert sum(phases.values()) <= saved["minutes"]
     model = StreamVLN.from_pretrained(str(tmp_path), dtype="float32")
     assert (model.grid, model.window_size, model.num_history, model.vision.window) == (12, 4, 2, 1)
     assert (model.vision.config.num_hidden_layers, model.vision.config.hidden_size) == (2, 128)

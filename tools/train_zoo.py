@@ -16,8 +16,8 @@ probability `beta`), labels the visited call states with the expert's chunk and 
 union; one cosine learning-rate cycle spans a stage's behaviour cloning and DAgger updates.
 The teacher (`Teacher`) is the shortest-path expert made imitable: it stops well inside the success
 radius and, on object goals, searches by turning left until the goal object has been in view.
-Deterministic from `seed`; writes the checkpoint (StreamVLN release layout) and `train.json`
-to `out`, curves to wandb (offline).
+Deterministic from `seed`; writes the checkpoint (StreamVLN release layout) and `train.json` (config,
+held-out checks, minutes in all and per phase) to `out`, curves to wandb (offline).
 """
 
 from __future__ import annotations
@@ -418,6 +418,7 @@ def averaged(model: StreamVLN, decay: float):
 
 
 # the settings a resumed run may change
+PHASES = ("rollouts", "updates", "checks")  # `train.json`'s phase_minutes: collecting, training, held-out checks
 RESUMABLE = ("resume", "out", "max_minutes", "tracker", "workers", "threads", "device")
 
 
@@ -528,13 +529,23 @@ def train(cfg: DictConfig, out: Path) -> dict:
     trail: dict = {}  # per stage: the weights that acted in each round's rollouts, and its picked episodes
     report = {"stages": [], "config": OmegaConf.to_container(cfg)}
     spent = 0.0  # minutes of the processes this run resumed from
+    phases = dict.fromkeys(PHASES, 0.0)  # minutes per part of the run (with the processes it resumed from)
     if state is not None:
         kept_state.update(state["kept"])
         trail = state["trail"]
         step[0] = state["step"]
         spent = state["report"]["minutes"]
+        phases.update(state["report"].get("phase_minutes", {}))
         resumed = {"stage": state["stage"], "round": state["round"], "minutes": spent}
         report.update(stages=state["report"]["stages"], resumed=[*state["report"].get("resumed", []), resumed])
+
+    @contextlib.contextmanager
+    def timed(phase: str):
+        begun = time.time()
+        try:
+            yield
+        finally:
+            phases[phase] += (time.time() - begun) / 60
 
     def log(row: dict) -> None:
         step[0] += 1
@@ -556,9 +567,12 @@ def train(cfg: DictConfig, out: Path) -> dict:
         samples = sum(len(r.calls) for r in data)
         report["stages"][index:] = [{"style": style, "samples": samples, "eval": rounds, "kept_round": kept}]
         report["minutes"] = spent + (time.time() - start) / 60
+        report["phase_minutes"] = dict(phases)
         (out / "train.json").write_text(json.dumps(report, indent=2))
+        parts = ", ".join(f"{k} {v:.1f}" for k, v in phases.items())
         print(
-            f"{style}: round {len(rounds) - 1} SR {srs[-1]:.1f}, keeping round {kept} ({report['minutes']:.1f} min)",
+            f"{style}: round {len(rounds) - 1} SR {srs[-1]:.1f}, keeping round {kept} "
+            f"({report['minutes']:.1f} min: {parts})",
             flush=True,
         )
         log({f"{style}/sr": srs[-1], f"{style}/spl": rounds[-1]["spl"]})
@@ -604,20 +618,22 @@ def train(cfg: DictConfig, out: Path) -> dict:
             workers = Workers(int(cfg.get("workers", 1)), env, scfg, int(cfg.threads))
             episodes = load_miniworld("train", int(stage.episodes), stage.style)
             search = stage.style == "goal"
-            data = replayed + workers.map(
-                None,
-                [
-                    ("rollout", e, 1.0, rollout_seed(cfg.seed, index, 0, i), search, model.grid)
-                    for i, e in enumerate(episodes)
-                ],
-            )
+            with timed("rollouts"):
+                data = replayed + workers.map(
+                    None,
+                    [
+                        ("rollout", e, 1.0, rollout_seed(cfg.seed, index, 0, i), search, model.grid)
+                        for i, e in enumerate(episodes)
+                    ],
+                )
             if done is not None:  # the rollouts of the rounds checked before, by the weights that acted in them
                 past = trail[index]
                 for r, picks in enumerate(past["picks"], start=1):
                     weights = past["policies"][r - 1]
-                    data += workers.map(
-                        actor(weights), dagger_tasks(cfg, episodes, picks, index, r, search, model.grid)
-                    )
+                    with timed("rollouts"):
+                        data += workers.map(
+                            actor(weights), dagger_tasks(cfg, episodes, picks, index, r, search, model.grid)
+                        )
             if done == math.inf:
                 replayed = data
                 continue
@@ -632,8 +648,10 @@ def train(cfg: DictConfig, out: Path) -> dict:
             if done is None:
                 trail[index] = {"policies": [], "picks": []}
                 if optim is not None:
-                    fit(model, data, bc_steps, cfg, rng, log, deadline, optim, ema)
-                rounds = [evaluate(policy, workers, held_out)]  # round 0: behaviour cloning
+                    with timed("updates"):
+                        fit(model, data, bc_steps, cfg, rng, log, deadline, optim, ema)
+                with timed("checks"):
+                    rounds = [evaluate(policy, workers, held_out)]  # round 0: behaviour cloning
                 checkpoint(index, stage.style, rounds, data, policy, ema, optim)
             else:  # go on from the state after check `done`
                 model.load_state_dict(state["model"])
@@ -654,10 +672,13 @@ def train(cfg: DictConfig, out: Path) -> dict:
                 begun = time.time()
                 picks = np.sort(rng.choice(len(episodes), min(len(episodes), int(scfg.dagger_episodes)), replace=False))
                 trail[index]["picks"].append(picks.tolist())
-                data += workers.map(policy, dagger_tasks(cfg, episodes, picks, index, r, search, model.grid))
+                with timed("rollouts"):
+                    data += workers.map(policy, dagger_tasks(cfg, episodes, picks, index, r, search, model.grid))
                 collect_s = time.time() - begun
-                fit(model, data, steps, cfg, rng, log, deadline, optim, ema)
-                rounds.append(evaluate(policy, workers, held_out))
+                with timed("updates"):
+                    fit(model, data, steps, cfg, rng, log, deadline, optim, ema)
+                with timed("checks"):
+                    rounds.append(evaluate(policy, workers, held_out))
                 checkpoint(index, stage.style, rounds, data, policy, ema, optim)
             model.load_state_dict(kept_state)  # `keep: best`: the next stage goes on from the kept round
             if cfg.get("replay", False):
