@@ -417,8 +417,8 @@ def averaged(model: StreamVLN, decay: float):
     return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay)).eval()
 
 
-# the settings a resumed run may change
 PHASES = ("rollouts", "updates", "checks")  # `train.json`'s phase_minutes: collecting, training, held-out checks
+# the settings a resumed run may change
 RESUMABLE = ("resume", "out", "max_minutes", "tracker", "workers", "threads", "device")
 
 

@@ -87,7 +87,7 @@ def _miniworld():
         import pyglet
 
         pyglet.options["headless"] = True
-        if "PYGLET_DEBUG_GL" not in os.environ:  # no glGetError after every GL call: same frames, ~10 % faster
+        if "PYGLET_DEBUG_GL" not in os.environ:  # no glGetError after every GL call: same frames, rollouts ~8 % faster
             pyglet.options["debug_gl"] = False
         import miniworld.entity as entity
         import miniworld.miniworld as mw
