@@ -50,6 +50,8 @@ ema: 0.0                   # > 0: DAgger rollouts, held-out checks and the saved
                            # average of the weights, this decay per update (0: the trained weights, the shipped agent's)
 lm_split: 2                # LM passes per batch: a new pass for calls under 1/lm_split of its longest (the shipped agent's;
                            # ~1.35x faster updates than .inf, one padded pass, with the same losses up to float rounding)
+lm_last_layer: all         # where the LM's last layer runs: all (every position; the shipped agent's) | targets (only at
+                           # the target positions the loss reads: ~1.2x faster updates, the same math up to float rounding)
 lr: 2.0e-3
 weight_decay: 0.01
 eval_episodes: 100         # held-out episodes per check

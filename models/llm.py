@@ -5,6 +5,7 @@ Every backend path runs through `LayerwiseLM`, so the unpruned and the pruned ru
 numerical path. Layers keep their own KV caches: after a pruning layer, later layers cache fewer
 tokens. Positions either stay the original ones (FastV) or are renumbered contiguously per layer
 from that layer's cache length (SparseVLM v1.5, whose decode uses each layer's cache length).
+`hidden_at` is the training-time forward that runs the last layer only at the rows a loss reads.
 """
 
 from __future__ import annotations
@@ -147,6 +148,44 @@ class LayerwiseLM:
                 out = pruner.prune_in_llm(idx, attn, h, visual_index)
                 h, pos, visual_index = _apply_prune(h, pos, visual_index, out.keep[0], out.extra, n_text)
         return self.lm.lm_head(self.model.norm(h[:, -1]))
+
+
+def hidden_at(lm: nn.Module, embeds: Tensor, positions: Tensor, rows: Tensor) -> Tensor:
+    """Final-norm hidden states `(B, P, C)` of a causal Qwen2 / Llama LM's forward over `embeds`
+    `(B, L, C)` at `positions` `(B, L)`, at the rows `rows` `(B, P)` only (training: the rows the loss
+    reads). Every layer but the last runs over all tokens; the last computes keys and values for all
+    of them and queries, attention and MLP at `rows` alone (causal: row `r` sees keys `0..r`), which
+    is what `lm.model(...)` gives there, the same math up to float rounding."""
+    base = lm.model
+    last = base.layers[-1]
+    attn = last.self_attn
+    if getattr(attn, "sliding_window", None):
+        raise ValueError(f"hidden_at needs full causal attention, got sliding_window={attn.sliding_window}")
+    b, n, _ = embeds.shape
+    keys = torch.arange(n, device=embeds.device)
+    causal = None  # SDPA's fused causal kernel, as `lm.model(...)` takes it
+    if base.config._attn_implementation != "sdpa":
+        causal = torch.zeros(n, n, dtype=embeds.dtype, device=embeds.device)
+        causal = causal.masked_fill_(keys[None, :] > keys[:, None], float("-inf"))[None, None]
+    h = embeds
+    for layer in base.layers[:-1]:
+        h = layer(h, attention_mask=causal, position_ids=positions, position_embeddings=base.rotary_emb(h, positions))
+    x = last.input_layernorm(h)  # (B, L, C)
+    pick = rows[..., None].expand(-1, -1, x.shape[-1])  # (B, P, C)
+    q = attn.q_proj(x.gather(1, pick)).view(b, rows.shape[1], -1, attn.head_dim).transpose(1, 2)
+    k = attn.k_proj(x).view(b, n, -1, attn.head_dim).transpose(1, 2)  # (B, kv_heads, L, hd)
+    v = attn.v_proj(x).view(b, n, -1, attn.head_dim).transpose(1, 2)
+    cos, sin = base.rotary_emb(x, positions)  # (B, L, hd)
+    at = rows[..., None].expand(-1, -1, cos.shape[-1])
+    q, k = _rotate(q, cos.gather(1, at), sin.gather(1, at)), _rotate(k, cos, sin)
+    allowed = keys[None, None, None, :] <= rows[:, None, :, None]  # (B, 1, P, L)
+    dropout = attn.attention_dropout if lm.training else 0.0
+    out = torch.nn.functional.scaled_dot_product_attention(
+        q, k, v, attn_mask=allowed, dropout_p=dropout, scale=attn.scaling, enable_gqa=True
+    )  # (B, H, P, hd)
+    h = h.gather(1, pick) + attn.o_proj(out.transpose(1, 2).reshape(b, rows.shape[1], -1))
+    h = h + last.mlp(last.post_attention_layernorm(h))
+    return base.norm(h)
 
 
 def _apply_prune(h: Tensor, pos: Tensor, visual_index: Tensor, keep: Tensor, extra: Tensor | None, n_text: int):

@@ -1,11 +1,12 @@
 """Seconds per training update of the zoo trainer (`tools/train_zoo.fit`'s loss, backward, AdamW step)
 with the LM in passes of similar lengths (`split` 2: `lm_split=2`, the trainer's default) against one padded
-pass (`inf`), side by side on the same batches of expert goal rollouts, with `conf/train_zoo.yaml`'s model.
+pass (`inf`), and with the LM's last layer at the target positions only (`lm_last_layer=targets`), side by
+side on the same batches of expert goal rollouts, with `conf/train_zoo.yaml`'s model.
 
     python profiling/bench_train.py --episodes 8 --updates 10
 
-The two settings alternate update by update on two copies of one model (same weights, same batches,
-same pruned views), so they see the same data; the loss column checks that they compute the same loss.
+The settings alternate update by update on copies of one model (same weights, same batches, same
+pruned views), so they see the same data; the loss column checks that they compute the same loss.
 """
 
 from __future__ import annotations
@@ -28,7 +29,11 @@ from tools.train_zoo import batch_loss, optimiser, pruned_view, recipe_model, ro
 
 ROOT = Path(__file__).resolve().parents[1]
 ONE_PASS = "one pass (split inf)"
-SPLITS = {"grouped (split 2)": 2.0, ONE_PASS: float("inf")}
+SETTINGS = {  # name: (lm_split, lm_last_layer)
+    "grouped (split 2)": (2.0, "all"),
+    ONE_PASS: (float("inf"), "all"),
+    "grouped, last layer at targets": (2.0, "targets"),
+}
 
 
 def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = None) -> dict:
@@ -42,19 +47,19 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
         for i, e in enumerate(load_miniworld("train", episodes, "goal"))
     ]
     items = [(ro, t, chunk) for ro in data for t, chunk in ro.calls]
-    models = {name: copy.deepcopy(model).train() for name in SPLITS}
+    models = {name: copy.deepcopy(model).train() for name in SETTINGS}
     optims = {name: optimiser(m, cfg, updates + 1) for name, m in models.items()}
-    stats = {name: {"seconds": 0.0, "loss": 0.0} for name in SPLITS}
+    stats = {name: {"seconds": 0.0, "loss": 0.0} for name in SETTINGS}
     rng = np.random.default_rng(seed)
     for step in range(updates + 1):
         batch = [items[i] for i in rng.permutation(len(items))[: int(cfg.batch_size)]]
         views = [
             pruned_view(ro, t, model.window_size, model.grid**2, model.num_history, cfg, rng) for ro, t, _ in batch
         ]
-        for name, split in SPLITS.items():
+        for name, (split, last_layer) in SETTINGS.items():
             m, (opt, sched) = models[name], optims[name]
             start = time.perf_counter()
-            loss = batch_loss(m, batch, views, split=split)
+            loss = batch_loss(m, batch, views, split=split, last_layer=last_layer)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -69,7 +74,7 @@ def table(stats: dict) -> str:
     """A markdown table: per setting, seconds per update, its ratio to one pass and the mean loss."""
     base = stats[ONE_PASS]["seconds"]
     rows = [f"| {n} | {s['seconds']:.3f} | {s['seconds'] / base:.2f}x | {s['loss']:.4f} |" for n, s in stats.items()]
-    return "\n".join(["| LM passes | s / update | vs one pass | mean loss |", "|---|---|---|---|", *rows])
+    return "\n".join(["| LM | s / update | vs one pass | mean loss |", "|---|---|---|---|", *rows])
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""The training-update benchmark: both LM pass settings compute the same loss; the table's ratios."""
+"""The training-update benchmark: every LM setting computes the same loss; the table's ratios."""
 
 import pytest
 from rendering import skip_unless_miniworld_renders
@@ -14,11 +14,11 @@ def test_table_gives_each_settings_ratio_to_one_pass():
     ]
 
 
-def test_both_settings_train_on_the_same_batches_to_the_same_loss():
+def test_every_setting_trains_on_the_same_batches_to_the_same_loss():
     from profiling.bench_train import run
 
     skip_unless_miniworld_renders()
     stats = run(episodes=1, updates=2, image_size=56)
-    grouped, one = stats.values()
-    assert grouped["loss"] == pytest.approx(one["loss"], rel=1e-4)
-    assert grouped["loss"] > 0 and grouped["seconds"] > 0 and one["seconds"] > 0
+    grouped, one, targets = stats.values()
+    assert grouped["loss"] == pytest.approx(one["loss"], rel=1e-4) == pytest.approx(targets["loss"], rel=1e-4)
+    assert grouped["loss"] > 0 and all(s["seconds"] > 0 for s in (grouped, one, targets))

@@ -6,7 +6,7 @@ import torch
 from transformers import DynamicCache, Qwen2Config, Qwen2ForCausalLM
 
 from models import build_backend
-from models.llm import LayerwiseLM
+from models.llm import LayerwiseLM, hidden_at
 from pruners import build_pruner
 
 
@@ -182,3 +182,40 @@ def test_pdrop_ranks_over_the_cached_keys_of_earlier_calls(lm):
     with torch.no_grad():
         probs = run._next_attention(1, out.hidden_states[2][:, 17:], cache, 17 + torch.arange(23)[None], rows, False)
     torch.testing.assert_close(probs, out.attentions[2][:, :, 17 + rows, 17:], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("impl", ["sdpa", "eager"])
+def test_hidden_at_gives_the_full_forwards_rows_and_gradients(impl):
+    """The last layer at some rows only (training): transformers' own forward at those rows, in
+    float64, with the same gradients for the inputs and every layer's parameters; duplicate rows allowed."""
+    torch.manual_seed(3)
+    cfg = Qwen2Config(
+        vocab_size=50, hidden_size=32, intermediate_size=48, num_hidden_layers=3, num_attention_heads=4,
+        num_key_value_heads=2, attn_implementation=impl,
+    )  # fmt: skip
+    lm = Qwen2ForCausalLM(cfg).double().train()
+    x = torch.randn(3, 13, 32, dtype=torch.float64, requires_grad=True)  # (B, L, C)
+    pos = torch.stack([torch.arange(13) + 5 * i for i in range(3)])
+    rows = torch.tensor([[0, 4, 12], [3, 3, 3], [9, 10, 11]])  # (B, P)
+    full = lm.model(inputs_embeds=x, position_ids=pos).last_hidden_state
+    ref = full.gather(1, rows[..., None].expand(-1, -1, 32))
+    got = hidden_at(lm, x, pos, rows)
+    tol = 1e-12 if impl == "sdpa" else 1e-6  # transformers' eager softmax runs in float32
+    torch.testing.assert_close(got, ref, rtol=0, atol=tol)
+    weights = torch.randn_like(ref)
+    params = [x, *lm.model.layers.parameters(), lm.model.norm.weight, lm.model.layers[-1].mlp.down_proj.weight]
+    want = torch.autograd.grad((ref * weights).sum(), params)
+    grads = torch.autograd.grad((got * weights).sum(), params)
+    for w, g in zip(want, grads):  # Qwen2's RMSNorm runs in float32: duplicate rows sum its rounding
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-6)
+    assert want[-1].abs().max() > 0.01  # the last layer's MLP gets a gradient: the check can fail
+
+
+def test_hidden_at_rejects_sliding_window_attention():
+    cfg = Qwen2Config(
+        vocab_size=50, hidden_size=32, intermediate_size=48, num_hidden_layers=2, num_attention_heads=4,
+        num_key_value_heads=2, use_sliding_window=True, sliding_window=4, max_window_layers=0,
+    )  # fmt: skip
+    lm = Qwen2ForCausalLM(cfg)
+    with pytest.raises(ValueError, match="hidden_at needs full causal attention, got sliding_window=4"):
+        hidden_at(lm, torch.zeros(1, 6, 32), torch.arange(6)[None], torch.tensor([[5]]))

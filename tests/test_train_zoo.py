@@ -290,6 +290,28 @@ def test_a_batch_of_pruned_and_whole_calls_gives_each_calls_logits_in_item_order
     assert targets.tolist() == torch.cat([a[1] for a in alone]).tolist()
 
 
+def test_the_last_layer_at_the_targets_gives_the_whole_passs_logits_and_gradients():
+    """`lm_last_layer=targets` (calls with 3, 4 and 2 target tokens, whole and pruned, in two LM
+    passes): the logits and every gradient of the loss as with the last layer over every position."""
+    m, items, _, _ = _calls_alone([1])
+    rng = np.random.default_rng(5)
+    views = [None, None, [rng.permutation(64)[:6] for _ in range(3)]]
+    out = {}
+    for last_layer in ("all", "targets"):
+        m.zero_grad(set_to_none=True)
+        logits, targets = target_logits(m, items, views, 2.0, last_layer)
+        torch.nn.functional.cross_entropy(logits, targets).backward()
+        out[last_layer] = logits.detach(), targets, {n: p.grad for n, p in m.named_parameters() if p.grad is not None}
+    (whole, t_all, g_all), (picked, t_picked, g_picked) = out["all"], out["targets"]
+    assert whole.shape == (9, m.llm.config.vocab_size) and t_all.tolist() == t_picked.tolist()
+    torch.testing.assert_close(picked, whole, rtol=1e-5, atol=1e-5)
+    assert g_picked.keys() == g_all.keys() and len(g_all) > 40
+    for name, grad in g_all.items():
+        torch.testing.assert_close(g_picked[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+    with pytest.raises(ValueError, match=r"last_layer must be one of \('all', 'targets'\), got 'first'"):
+        target_logits(m, items, views, 2.0, "first")
+
+
 def test_stop_weight_weighs_the_tokens_of_chunks_that_end_in_stop():
     m, items, alone, tokens = _calls_alone([0])
     with torch.no_grad():

@@ -44,6 +44,7 @@ from eval.envs.base import TURN_DEG  # noqa: E402
 from eval.envs.miniworld import MiniWorldVLN, _heading, load_miniworld  # noqa: E402
 from eval.metrics import aggregate  # noqa: E402
 from eval.run import run_episode  # noqa: E402
+from models.llm import hidden_at  # noqa: E402
 from models.streamvln import ACTIONS, PRESETS, StreamVLN, history_indices  # noqa: E402
 from models.vision import to_pixels  # noqa: E402
 from pruners.budget import keep_count  # noqa: E402
@@ -58,6 +59,7 @@ from tools.zoo_sanity import (  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SYMBOLS = {v: k for k, v in ACTIONS.items()}
+LAST_LAYER = ("all", "targets")  # `lm_last_layer`: where the LM's last layer runs in training
 
 
 @dataclass
@@ -222,11 +224,20 @@ def pruned_view(ro: Rollout, t: int, window: int, n: int, history: int, cfg, rng
     return [goal_first(ro.goal_change[i], k, rng.random(n)) for i in frames]
 
 
-def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]], views=None, split: float = math.inf):
+def target_logits(
+    model: StreamVLN,
+    items: list[tuple[Rollout, int, list[int]]],
+    views=None,
+    split: float = math.inf,
+    last_layer: str = "all",
+):
     """Teacher-forced logits `(T, V)` at the target positions of a batch of calls (memory + current
     frame) and the target ids `(T,)`; `views` (one per item, see `pruned_view`) keeps only those
     patches of a call's frames, at their unpruned positions when the model has `keep_positions`
-    (as a pruned call at inference). The LM runs in passes of similar lengths (`groups`, `split`)."""
+    (as a pruned call at inference). The LM runs in passes of similar lengths (`groups`, `split`),
+    its last layer over every position or the targets only (`last_layer`, `_scored_logits`)."""
+    if last_layer not in LAST_LAYER:
+        raise ValueError(f"last_layer must be one of {LAST_LAYER}, got {last_layer!r}")
     frame_lists = [(memory_frames(t, model.num_history, model.window_size), t) for _, t, _ in items]
     pixels = to_pixels([ro.frames[i] for (ro, _, _), (hist, t) in zip(items, frame_lists) for i in [*hist, t]])
     feats, _ = model.vision.encode(pixels.to(model.device))  # (F, N, Dv)
@@ -252,7 +263,8 @@ def target_logits(model: StreamVLN, items: list[tuple[Rollout, int, list[int]]],
         positions.append(torch.cat([offsets, offsets[-1] + torch.arange(1, target.numel(), device=model.device)]))
     passes = groups(seqs, split)
     logits = [
-        _scored_logits(model, [seqs[i] for i in g], [labels[i] for i in g], [positions[i] for i in g]) for g in passes
+        _scored_logits(model, [seqs[i] for i in g], [labels[i] for i in g], [positions[i] for i in g], last_layer)
+        for g in passes
     ]
     order = [i for g in passes for i in g]
     counts = [int((labels[i] != -100).sum()) for i in order]
@@ -277,8 +289,10 @@ def groups(seqs: list[torch.Tensor], split: float = math.inf) -> list[list[int]]
     return [sorted(g) for g in out]
 
 
-def _scored_logits(model: StreamVLN, seqs, labels, positions) -> torch.Tensor:
-    """One LM pass over right-padded sequences: the logits `(T, V)` at their target positions."""
+def _scored_logits(model: StreamVLN, seqs, labels, positions, last_layer: str = "all") -> torch.Tensor:
+    """One LM pass over right-padded sequences: the logits `(T, V)` at their target positions, with
+    the last decoder layer over every position (`all`) or at the target positions alone (`targets`,
+    `hidden_at`)."""
     length = max(s.shape[0] for s in seqs)
     x = torch.stack([F.pad(s, (0, 0, 0, length - s.shape[0])) for s in seqs])  # (B, L, H), right-padded
     y = torch.stack([F.pad(lab, (0, length - lab.shape[0]), value=-100) for lab in labels])
@@ -286,8 +300,16 @@ def _scored_logits(model: StreamVLN, seqs, labels, positions) -> torch.Tensor:
         [torch.cat([p, p[-1] + torch.arange(1, length - p.numel() + 1, device=p.device)]) for p in positions]
     )
     # causal attention never looks right, so right padding needs no mask (and SDPA keeps its fused kernel)
-    hidden = model.llm.model(inputs_embeds=x, position_ids=pos).last_hidden_state  # (B, L, H)
-    return model.llm.lm_head(hidden[y != -100])  # (T, V): the head runs on the target positions only
+    if last_layer == "all":
+        hidden = model.llm.model(inputs_embeds=x, position_ids=pos).last_hidden_state  # (B, L, H)
+        return model.llm.lm_head(hidden[y != -100])  # (T, V): the head runs on the target positions only
+    target = y != -100  # (B, L)
+    counts = target.sum(1)
+    rank = torch.arange(int(counts.max()), device=y.device)  # (P,)
+    valid = rank[None, :] < counts[:, None]  # (B, P)
+    rows = torch.sort(torch.where(target, torch.arange(length, device=y.device), length), dim=1).values
+    rows = torch.where(valid, rows[:, : rank.numel()], 0)  # (B, P): each item's target rows, ascending; 0 pads
+    return model.llm.lm_head(hidden_at(model.llm, x, pos, rows)[valid])  # (T, V), in `hidden[y != -100]` order
 
 
 def batch_loss(
@@ -296,13 +318,14 @@ def batch_loss(
     views=None,
     stop_weight: float = 1.0,
     split: float = math.inf,
+    last_layer: str = "all",
 ) -> torch.Tensor:
     """Weighted mean next-token loss on the target tokens (`target_logits`): the tokens of chunks that
     end in STOP weigh `stop_weight`, the others 1 (1: the plain mean). STOP is one label in ~27 per
     expert episode and rarer still in DAgger rollouts that wander, so runs can drift to never stopping."""
     if not stop_weight > 0:
         raise ValueError(f"stop_weight must be > 0, got {stop_weight}")
-    logits, targets = target_logits(model, items, views, split)
+    logits, targets = target_logits(model, items, views, split, last_layer)
     loss = F.cross_entropy(logits.float(), targets, reduction="none")  # (T,)
     if stop_weight == 1.0:
         return loss.mean()
@@ -337,7 +360,14 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
         del order[: cfg.batch_size]
         grid = (model.grid**2, model.num_history)
         views = [pruned_view(ro, t, model.window_size, *grid, cfg, rng) for ro, t, _ in batch]
-        loss = batch_loss(model, batch, views, float(cfg.get("stop_weight", 1.0)), float(cfg.get("lm_split", math.inf)))
+        loss = batch_loss(
+            model,
+            batch,
+            views,
+            float(cfg.get("stop_weight", 1.0)),
+            float(cfg.get("lm_split", math.inf)),
+            str(cfg.get("lm_last_layer", "all")),
+        )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -522,6 +552,8 @@ def train(cfg: DictConfig, out: Path) -> dict:
     decay = float(cfg.get("ema", 0.0))
     if not 0.0 <= decay < 1.0:
         raise ValueError(f"ema must be in [0, 1) (0: off), got {decay}")
+    if cfg.get("lm_last_layer", "all") not in LAST_LAYER:
+        raise ValueError(f"lm_last_layer must be one of {LAST_LAYER}, got {cfg.lm_last_layer!r}")
     state = resume_state(cfg, out) if cfg.get("resume", False) else None
     logger, step = _logger(cfg, out), [0]
     kept_state: dict = {}  # the weights last saved: a later stage starts from them
