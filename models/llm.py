@@ -180,8 +180,9 @@ def hidden_at(lm: nn.Module, embeds: Tensor, positions: Tensor, rows: Tensor) ->
     q, k = _rotate(q, cos.gather(1, at), sin.gather(1, at)), _rotate(k, cos, sin)
     allowed = keys[None, None, None, :] <= rows[:, None, :, None]  # (B, 1, P, L)
     dropout = attn.attention_dropout if lm.training else 0.0
+    groups = q.shape[1] // k.shape[1]
     out = torch.nn.functional.scaled_dot_product_attention(
-        q, k, v, attn_mask=allowed, dropout_p=dropout, scale=attn.scaling, enable_gqa=True
+        q, _repeat_kv(k, groups), _repeat_kv(v, groups), attn_mask=allowed, dropout_p=dropout, scale=attn.scaling
     )  # (B, H, P, hd)
     h = h.gather(1, pick) + attn.o_proj(out.transpose(1, 2).reshape(b, rows.shape[1], -1))
     h = h + last.mlp(last.post_attention_layernorm(h))
