@@ -45,6 +45,18 @@ def _probabilities(q: Tensor, k: Tensor, scaling: float, rows: Tensor, past: int
     return scores.masked_fill(~allowed, float("-inf")).softmax(dim=-1)[..., past:]
 
 
+def _causal_mask(config, past: int, length: int, like: Tensor) -> Tensor | None:
+    """Additive causal mask `(1, 1, L, past + L)` for `length` queries after `past` cached keys (works
+    for sdpa and eager); None for one query, and None for SDPA on an empty cache, so it takes its fused
+    causal kernel."""
+    if length == 1 or (past == 0 and config._attn_implementation == "sdpa"):
+        return None
+    keys = torch.arange(past + length, device=like.device)
+    allowed = keys[None, :] <= (past + torch.arange(length, device=like.device))[:, None]
+    mask = torch.zeros(allowed.shape, dtype=like.dtype, device=like.device)
+    return mask.masked_fill_(~allowed, float("-inf"))[None, None]
+
+
 class LayerwiseLM:
     """Runs `lm.model.layers` one by one with an explicit causal mask and per-layer positions."""
 
@@ -57,16 +69,6 @@ class LayerwiseLM:
     def reset(self) -> None:
         """Start of a window: positions count from 0 again (the caller drops the cache)."""
         self.next_position = 0
-
-    def _attention_mask(self, past: int, length: int, like: Tensor) -> Tensor | None:
-        """Additive causal mask `(1, 1, L, past + L)` (works for sdpa and eager); None for one query,
-        and None for SDPA on an empty cache, so it takes its fused causal kernel."""
-        if length == 1 or (past == 0 and self.model.config._attn_implementation == "sdpa"):
-            return None
-        keys = torch.arange(past + length, device=like.device)
-        allowed = keys[None, :] <= (past + torch.arange(length, device=like.device))[:, None]
-        mask = torch.zeros(allowed.shape, dtype=like.dtype, device=like.device)
-        return mask.masked_fill_(~allowed, float("-inf"))[None, None]
 
     def _text_attention(
         self, layer: nn.Module, idx: int, h_in: Tensor, cache: DynamicCache, pos: Tensor, rows: Tensor, past: int
@@ -133,7 +135,7 @@ class LayerwiseLM:
             h_in = h
             h = layer(
                 h,
-                attention_mask=self._attention_mask(past, h.shape[1], h),
+                attention_mask=_causal_mask(self.model.config, past, h.shape[1], h),
                 position_ids=pos,
                 past_key_values=cache,
                 use_cache=True,
@@ -162,11 +164,7 @@ def hidden_at(lm: nn.Module, embeds: Tensor, positions: Tensor, rows: Tensor) ->
     if getattr(attn, "sliding_window", None):
         raise ValueError(f"hidden_at needs full causal attention, got sliding_window={attn.sliding_window}")
     b, n, _ = embeds.shape
-    keys = torch.arange(n, device=embeds.device)
-    causal = None  # SDPA's fused causal kernel, as `lm.model(...)` takes it
-    if base.config._attn_implementation != "sdpa":
-        causal = torch.zeros(n, n, dtype=embeds.dtype, device=embeds.device)
-        causal = causal.masked_fill_(keys[None, :] > keys[:, None], float("-inf"))[None, None]
+    causal = _causal_mask(base.config, 0, n, embeds)  # None for SDPA: its fused causal kernel, as `lm.model(...)`
     h = embeds
     for layer in base.layers[:-1]:
         h = layer(h, attention_mask=causal, position_ids=positions, position_embeddings=base.rotary_emb(h, positions))
@@ -178,7 +176,7 @@ def hidden_at(lm: nn.Module, embeds: Tensor, positions: Tensor, rows: Tensor) ->
     cos, sin = base.rotary_emb(x, positions)  # (B, L, hd)
     at = rows[..., None].expand(-1, -1, cos.shape[-1])
     q, k = _rotate(q, cos.gather(1, at), sin.gather(1, at)), _rotate(k, cos, sin)
-    allowed = keys[None, None, None, :] <= rows[:, None, :, None]  # (B, 1, P, L)
+    allowed = torch.arange(n, device=rows.device) <= rows[:, None, :, None]  # (B, 1, P, L)
     dropout = attn.attention_dropout if lm.training else 0.0
     groups = q.shape[1] // k.shape[1]
     out = torch.nn.functional.scaled_dot_product_attention(
