@@ -52,6 +52,8 @@ lm_split: 2                # LM passes per batch: a new pass for calls under 1/l
                            # ~1.35x faster updates than .inf, one padded pass, with the same losses up to float rounding)
 lm_last_layer: all         # where the LM's last layer runs: all (every position; the shipped agent's) | targets (only at
                            # the target positions the loss reads: ~1.2x faster updates, the same math up to float rounding)
+update_procs: 1            # processes that share each update's batch, one torch thread each (1: this process on `threads`,
+                           # the shipped agent's; 2 on 2 cores: ~1.3x faster updates, the same loss up to float rounding)
 lr: 2.0e-3
 weight_decay: 0.01
 eval_episodes: 100         # held-out episodes per check

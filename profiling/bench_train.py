@@ -1,7 +1,8 @@
 """Seconds per training update of the zoo trainer (`tools/train_zoo.fit`'s loss, backward, AdamW step)
 with the LM in passes of similar lengths (`split` 2: `lm_split=2`, the trainer's default) against one padded
-pass (`inf`), and with the LM's last layer at the target positions only (`lm_last_layer=targets`), side by
-side on the same batches of expert goal rollouts, with `conf/train_zoo.yaml`'s model.
+pass (`inf`), with the LM's last layer at the target positions only (`lm_last_layer=targets`), and with that
+batch shared out to two processes of one thread each (`update_procs=2`), side by side on the same batches
+of expert goal rollouts, with `conf/train_zoo.yaml`'s model.
 
     python profiling/bench_train.py --episodes 8 --updates 10
 
@@ -24,21 +25,24 @@ from omegaconf import OmegaConf
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from eval.distributed import spawn_pool  # noqa: E402
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
-from tools.train_zoo import batch_loss, optimiser, pruned_view, recipe_model, rollout  # noqa: E402
+from tools.train_zoo import _helper_start, backward_batch, optimiser, pruned_view, recipe_model, rollout  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ONE_PASS = "one pass (split inf)"
-SETTINGS = {  # name: (lm_split, lm_last_layer)
-    "grouped (split 2)": (2.0, "all"),
-    ONE_PASS: (float("inf"), "all"),
-    "grouped, last layer at targets": (2.0, "targets"),
+SETTINGS = {  # name: (lm_split, lm_last_layer, update_procs)
+    "grouped (split 2)": (2.0, "all", 1),
+    ONE_PASS: (float("inf"), "all", 1),
+    "grouped, last layer at targets": (2.0, "targets", 1),
+    "grouped, targets, 2 processes": (2.0, "targets", 2),
 }
 
 
-def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = None) -> dict:
+def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = None, threads: int = 2) -> dict:
     """Per setting: mean seconds per update and mean loss over `updates` batches (after one warm-up);
-    `image_size` over the recipe's (tests)."""
+    `image_size` over the recipe's (tests). One-process settings use `threads` torch threads; with
+    `update_procs` processes each has one (the helpers wait in a pool while the others run)."""
     cfg = OmegaConf.load(ROOT / "conf" / "train_zoo.yaml")
     model = recipe_model(cfg, seed, None if image_size is None else {"image_size": image_size})
     env = MiniWorldVLN(image_size=model.vision.config.image_size, success_distance=1.0, max_steps=int(cfg.max_steps))
@@ -51,22 +55,25 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
     optims = {name: optimiser(m, cfg, updates + 1) for name, m in models.items()}
     stats = {name: {"seconds": 0.0, "loss": 0.0} for name in SETTINGS}
     rng = np.random.default_rng(seed)
-    for step in range(updates + 1):
-        batch = [items[i] for i in rng.permutation(len(items))[: int(cfg.batch_size)]]
-        views = [
-            pruned_view(ro, t, model.window_size, model.grid**2, model.num_history, cfg, rng) for ro, t, _ in batch
-        ]
-        for name, (split, last_layer) in SETTINGS.items():
-            m, (opt, sched) = models[name], optims[name]
-            start = time.perf_counter()
-            loss = batch_loss(m, batch, views, split=split, last_layer=last_layer)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            if step:  # the first update warms up
-                stats[name]["seconds"] += (time.perf_counter() - start) / updates
-                stats[name]["loss"] += loss.item() / updates
+    helpers = max(procs for _, _, procs in SETTINGS.values()) - 1
+    with spawn_pool(helpers, _helper_start, (copy.deepcopy(model).train(),)) as pool:
+        for step in range(updates + 1):
+            batch = [items[i] for i in rng.permutation(len(items))[: int(cfg.batch_size)]]
+            views = [
+                pruned_view(ro, t, model.window_size, model.grid**2, model.num_history, cfg, rng) for ro, t, _ in batch
+            ]
+            for name, (split, last_layer, procs) in SETTINGS.items():
+                m, (opt, sched) = models[name], optims[name]
+                torch.set_num_threads(threads if procs == 1 else 1)
+                start = time.perf_counter()
+                opt.zero_grad(set_to_none=True)
+                loss = backward_batch(m, batch, views, 1.0, split, last_layer, procs, pool if procs > 1 else None)
+                opt.step()
+                sched.step()
+                if step:  # the first update warms up
+                    stats[name]["seconds"] += (time.perf_counter() - start) / updates
+                    stats[name]["loss"] += loss / updates
+    torch.set_num_threads(threads)
     return stats
 
 
@@ -83,8 +90,7 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=10, help="timed updates per setting")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    print(table(run(args.episodes, args.updates)))
+    print(table(run(args.episodes, args.updates, threads=args.threads)))
 
 
 if __name__ == "__main__":

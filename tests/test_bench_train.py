@@ -19,6 +19,7 @@ def test_every_setting_trains_on_the_same_batches_to_the_same_loss():
 
     skip_unless_miniworld_renders()
     stats = run(episodes=1, updates=2, image_size=56)
-    grouped, one, targets = stats.values()
-    assert grouped["loss"] == pytest.approx(one["loss"], rel=1e-4) == pytest.approx(targets["loss"], rel=1e-4)
-    assert grouped["loss"] > 0 and all(s["seconds"] > 0 for s in (grouped, one, targets))
+    grouped, *others = stats.values()
+    assert len(others) == 3 and grouped["loss"] > 0
+    for s in others:
+        assert s["loss"] == pytest.approx(grouped["loss"], rel=1e-4) and s["seconds"] > 0

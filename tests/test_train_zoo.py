@@ -312,6 +312,60 @@ def test_the_last_layer_at_the_targets_gives_the_whole_passs_logits_and_gradient
         target_logits(m, items, views, 2.0, "first")
 
 
+def test_shares_deal_out_the_batch_by_kept_patches():
+    views = [None, [[0, 1], [2]], None, [[5]], [[1, 2, 3]]]
+    # costs 3 * 64, 3, 2 * 64, 1, 3: by cost (ties in batch order) 0, 2, 1, 4, 3, dealt out in turn
+    assert train_zoo.shares(views, [3, 2, 2, 1, 1], 64, 2) == [[0, 1, 3], [2, 4]]
+    assert train_zoo.shares(views, [3, 2, 2, 1, 1], 64, 3) == [[0, 4], [2, 3], [1]]
+    assert train_zoo.shares(views[:1], [3], 64, 2) == [[0], []]
+
+
+def _gradients(m, items, views, **kwargs) -> tuple[float, dict]:
+    m.zero_grad(set_to_none=True)
+    loss = train_zoo.backward_batch(m, items, views, **kwargs)
+    return loss, {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+
+
+def test_an_update_shared_out_gives_the_whole_batchs_loss_and_gradients():
+    """`update_procs` 2 and 3 (shares of 2 + 1 and 1 + 1 + 1 calls with 3, 4 and 4 target tokens, one
+    pruned; STOP tokens weighed 3): the loss and every gradient of the batch computed at once."""
+    m, items, _, tokens = _calls_alone([3, 0])
+    assert tokens.tolist() == [3.0, 4.0, 4.0]
+    rng = np.random.default_rng(6)
+    views = [None, None, [rng.permutation(64)[:6] for _ in range(3)]]
+    for stop_weight in (1.0, 3.0):
+        kw = dict(stop_weight=stop_weight, split=2.0, last_layer="targets")
+        whole, g_whole = _gradients(m, items, views, **kw)
+        assert len(g_whole) > 40
+        for procs in (2, 3):
+            loss, g = _gradients(m, items, views, procs=procs, **kw)
+            assert loss == pytest.approx(whole, rel=1e-5) and g.keys() == g_whole.keys()
+            for name, grad in g_whole.items():
+                torch.testing.assert_close(g[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+    with pytest.raises(ValueError, match="procs must be an int >= 1, got 0"):
+        train_zoo.backward_batch(m, items, views, procs=0)
+
+
+def test_update_helpers_compute_their_shares_at_the_current_weights():
+    """A helper process (one thread) starts from an older copy of the weights: it gets the current
+    ones with every share, so its part of the gradient is the one computed here."""
+    import copy
+
+    from eval.distributed import spawn_pool
+
+    m, items, _, _ = _calls_alone([3, 0])
+    old = copy.deepcopy(m)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.mul_(1.1)
+    here, g_here = _gradients(m, items, None, procs=2)
+    with spawn_pool(1, train_zoo._helper_start, (old,)) as pool:
+        loss, g = _gradients(m, items, None, procs=2, pool=pool)
+    assert loss == pytest.approx(here, rel=1e-5) and g.keys() == g_here.keys()
+    for name, grad in g_here.items():
+        torch.testing.assert_close(g[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+
+
 def test_stop_weight_weighs_the_tokens_of_chunks_that_end_in_stop():
     m, items, alone, tokens = _calls_alone([0])
     with torch.no_grad():
@@ -660,6 +714,10 @@ def test_with_ema_the_averaged_weights_act_are_checked_and_saved(tmp_path, monke
     assert any(not torch.equal(saved[k], v) for k, v in ends[-1].items())  # not the trained weights
     with pytest.raises(ValueError, match=r"ema must be in \[0, 1\) \(0: off\), got 1.0"):
         tz.train(_short_run_config(ema=1.0), tmp_path)
+    with pytest.raises(ValueError, match=r"update_procs must be an int >= 1, got 0"):
+        tz.train(_short_run_config(update_procs=0), tmp_path)
+    with pytest.raises(ValueError, match=r"update_procs > 1 shares updates out to CPU processes; got device='cuda'"):
+        tz.train(_short_run_config(update_procs=2, device="cuda"), tmp_path)
 
 
 def test_a_stage_without_updates_only_collects_rollouts_for_the_next(tmp_path, monkeypatch):

@@ -64,7 +64,8 @@ LAST_LAYER = ("all", "targets")  # `lm_last_layer`: where the LM's last layer ru
 
 @dataclass
 class Rollout:
-    """One episode's frames `(T + 1, S, S, 3)` uint8, its instruction and the labelled call steps."""
+    """One episode's frames `(T + 1, S, S, 3)` uint8 (or a step -> frame dict: `_frames_only`), its
+    instruction and the labelled call steps."""
 
     instruction: str
     frames: np.ndarray
@@ -329,10 +330,113 @@ def batch_loss(
     loss = F.cross_entropy(logits.float(), targets, reduction="none")  # (T,)
     if stop_weight == 1.0:
         return loss.mean()
-    weights = torch.cat(
-        [torch.full((len(target_ids(model, c)),), stop_weight if 0 in c else 1.0) for _, _, c in items]
-    ).to(loss.device)  # (T,): the targets come item by item
+    weights = torch.cat(token_weights(model, items, stop_weight)).to(loss.device)  # (T,): item by item
     return (weights * loss).sum() / weights.sum()
+
+
+def token_weights(model: StreamVLN, items, stop_weight: float) -> list[torch.Tensor]:
+    """Per item, the loss weight of each of its target tokens: `stop_weight` in chunks that end in STOP, else 1."""
+    return [torch.full((len(target_ids(model, c)),), stop_weight if 0 in c else 1.0) for _, _, c in items]
+
+
+def shares(views, frames: list[int], n: int, parts: int) -> list[list[int]]:
+    """A batch's item indices in `parts` shares of similar cost: items by kept patches (a view's, else
+    `frames[j] * n`), most first (ties: batch order), dealt out in turn; each share in batch order."""
+    cost = [f * n if v is None else sum(len(i) for i in v) for v, f in zip(views, frames)]
+    order = sorted(range(len(cost)), key=lambda j: -cost[j])
+    return [sorted(order[k::parts]) for k in range(parts)]
+
+
+def _share_grads(model: StreamVLN, task: tuple) -> tuple[float, np.ndarray, list[bool]]:
+    """One share of a batch: its part of the batch loss, sum(w * loss) / `total` over its target tokens
+    (`total`: the whole batch's weight), that part's gradient as one flat float32 vector (zeros where a
+    parameter gets none) and which parameters get one."""
+    items, views, weights, total, split, last_layer = task
+    logits, targets = target_logits(model, items, views, split, last_layer)
+    loss = (weights.to(logits.device) * F.cross_entropy(logits.float(), targets, reduction="none")).sum() / total
+    params = list(model.parameters())
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    flat = torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1) for p, g in zip(params, grads)])
+    return loss.item(), flat.detach().cpu().numpy(), [g is not None for g in grads]
+
+
+_HELPER: dict = {}  # an update helper's model copy (`backward_batch`)
+
+
+def _helper_start(model: StreamVLN) -> None:
+    torch.set_num_threads(1)
+    _HELPER["model"] = model.train()
+
+
+def _helper_share(job: tuple) -> tuple[float, np.ndarray, list[bool]]:
+    """`_share_grads` in an update helper, at the weights `job[0]` (one flat float32 vector)."""
+    weights, task = job
+    model = _HELPER["model"]
+    with torch.no_grad():
+        params = list(model.parameters())
+        for p, w in zip(params, torch.from_numpy(weights.copy()).split([p.numel() for p in params])):
+            p.copy_(w.view_as(p))
+    return _share_grads(model, task)
+
+
+def _frames_only(model: StreamVLN, items) -> list:
+    """`items` with rollouts that hold only the frames their calls read (a step -> frame dict), to send."""
+    out = []
+    for ro, t, chunk in items:
+        steps = [*memory_frames(t, model.num_history, model.window_size), t]
+        out.append((Rollout(ro.instruction, {i: ro.frames[i] for i in steps}), t, chunk))
+    return out
+
+
+def backward_batch(
+    model: StreamVLN,
+    items: list[tuple[Rollout, int, list[int]]],
+    views=None,
+    stop_weight: float = 1.0,
+    split: float = math.inf,
+    last_layer: str = "all",
+    procs: int = 1,
+    pool=None,
+) -> float:
+    """The gradient of `batch_loss` into the parameters' `.grad` (which must be cleared); returns the
+    loss. `procs` > 1: data parallel, the same loss up to float rounding: the batch in `procs` shares
+    of similar cost (`shares`), each share's part of the loss differentiated alone (`_share_grads`), the
+    first here and the others by `pool`'s update helpers (`_helper_start`, one torch thread each) or,
+    without a pool, here in turn; the parts' gradients are summed in share order."""
+    if isinstance(procs, bool) or not isinstance(procs, int) or procs < 1:
+        raise ValueError(f"procs must be an int >= 1, got {procs!r}")
+    if procs == 1:
+        loss = batch_loss(model, items, views, stop_weight, split, last_layer)
+        loss.backward()
+        return loss.item()
+    if not stop_weight > 0:
+        raise ValueError(f"stop_weight must be > 0, got {stop_weight}")
+    views = [None] * len(items) if views is None else views
+    frames = [len(memory_frames(t, model.num_history, model.window_size)) + 1 for _, t, _ in items]
+    weights = token_weights(model, items, stop_weight)
+    total = float(torch.cat(weights).sum())
+    tasks = [
+        ([items[j] for j in share], [views[j] for j in share], torch.cat([weights[j] for j in share]), total)
+        for share in shares(views, frames, model.grid**2, procs)
+    ]
+    params = list(model.parameters())
+    pending = []
+    if pool is not None:
+        now = torch.cat([p.detach().reshape(-1) for p in params]).cpu().numpy()
+        pending = [
+            pool.apply_async(_helper_share, ((now, (_frames_only(model, it), v, w, tot, split, last_layer)),))
+            for it, v, w, tot in tasks[1:]
+        ]
+        tasks = tasks[:1]
+    results = [_share_grads(model, (*task, split, last_layer)) for task in tasks] + [job.get() for job in pending]
+    flat = torch.from_numpy(results[0][1].copy())
+    for _, grads, _ in results[1:]:
+        flat += torch.from_numpy(grads)
+    used = [any(r[2][i] for r in results) for i in range(len(params))]
+    for p, g, u in zip(params, flat.split([p.numel() for p in params]), used):
+        if u:
+            p.grad = g.view_as(p).to(p.device, p.dtype).clone()
+    return sum(r[0] for r in results)
 
 
 def optimiser(model, cfg, steps: int):
@@ -344,40 +448,51 @@ def optimiser(model, cfg, steps: int):
 def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, optim=None, ema=None) -> None:
     """`steps` updates on batches of the call samples in `data` (reshuffled passes), with `optim`
     (optimiser and schedule, continued across calls) or a fresh `optimiser(model, cfg, steps)`; an
-    `averaged` model `ema` takes in the weights after every update."""
+    `averaged` model `ema` takes in the weights after every update. `cfg.update_procs` > 1: each
+    update's batch is shared out to that many processes of one torch thread each (`backward_batch`)."""
     if steps <= 0:
         return
     items = [(ro, t, chunk) for ro in data for t, chunk in ro.calls]
     opt, sched = optim or optimiser(model, cfg, steps)
+    procs = int(cfg.get("update_procs", 1))
     model.train()
     order = []
-    for step in range(steps):
-        if time.time() > deadline:
-            break
-        if len(order) < cfg.batch_size:
-            order += rng.permutation(len(items)).tolist()
-        batch = [items[i] for i in order[: cfg.batch_size]]
-        del order[: cfg.batch_size]
-        grid = (model.grid**2, model.num_history)
-        views = [pruned_view(ro, t, model.window_size, *grid, cfg, rng) for ro, t, _ in batch]
-        loss = batch_loss(
-            model,
-            batch,
-            views,
-            float(cfg.get("stop_weight", 1.0)),
-            float(cfg.get("lm_split", math.inf)),
-            str(cfg.get("lm_last_layer", "all")),
-        )
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        sched.step()
-        if ema is not None:
-            ema.update_parameters(model)
-        log({"loss": loss.item(), "lr": sched.get_last_lr()[0]})
-        if step % 50 == 0 or step == steps - 1:
-            print(f"  step {step + 1}/{steps} loss {loss.item():.3f} lr {sched.get_last_lr()[0]:.2e}", flush=True)
+    with contextlib.ExitStack() as stack:
+        pool = None
+        if procs > 1:
+            threads = torch.get_num_threads()
+            stack.callback(torch.set_num_threads, threads)
+            torch.set_num_threads(1)
+            helper = copy.deepcopy(model).to("cpu")
+            pool = stack.enter_context(spawn_pool(procs - 1, _helper_start, (helper,)))
+        for step in range(steps):
+            if time.time() > deadline:
+                break
+            if len(order) < cfg.batch_size:
+                order += rng.permutation(len(items)).tolist()
+            batch = [items[i] for i in order[: cfg.batch_size]]
+            del order[: cfg.batch_size]
+            grid = (model.grid**2, model.num_history)
+            views = [pruned_view(ro, t, model.window_size, *grid, cfg, rng) for ro, t, _ in batch]
+            opt.zero_grad(set_to_none=True)
+            loss = backward_batch(
+                model,
+                batch,
+                views,
+                float(cfg.get("stop_weight", 1.0)),
+                float(cfg.get("lm_split", math.inf)),
+                str(cfg.get("lm_last_layer", "all")),
+                procs,
+                pool,
+            )
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            sched.step()
+            if ema is not None:
+                ema.update_parameters(model)
+            log({"loss": loss, "lr": sched.get_last_lr()[0]})
+            if step % 50 == 0 or step == steps - 1:
+                print(f"  step {step + 1}/{steps} loss {loss:.3f} lr {sched.get_last_lr()[0]:.2e}", flush=True)
     model.eval()
 
 
@@ -538,6 +653,11 @@ def train(cfg: DictConfig, out: Path) -> dict:
     start = time.time()
     deadline = start + 60 * float(cfg.max_minutes)  # this process's budget (a resumed run gets its own)
     device = str(cfg.get("device", "cpu"))
+    procs = cfg.get("update_procs", 1)
+    if isinstance(procs, bool) or not isinstance(procs, int) or procs < 1:
+        raise ValueError(f"update_procs must be an int >= 1, got {procs!r}")
+    if procs > 1 and device != "cpu":
+        raise ValueError(f"update_procs > 1 shares updates out to CPU processes; got device={device!r} (use 1)")
 
     backend = overrides(cfg, "model")
     if cfg.get("init"):  # fine-tune a checkpoint, with the preset's backend settings
