@@ -342,6 +342,9 @@ def test_an_update_shared_out_gives_the_whole_batchs_loss_and_gradients():
             assert loss == pytest.approx(whole, rel=1e-5) and g.keys() == g_whole.keys()
             for name, grad in g_whole.items():
                 torch.testing.assert_close(g[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+    one, g_one = _gradients(m, items[:1], views[:1])
+    loss, g = _gradients(m, items[:1], views[:1], procs=2)  # one item: a share for one process only
+    assert loss == pytest.approx(one, rel=1e-5) and g.keys() == g_one.keys()
     with pytest.raises(ValueError, match="procs must be an int >= 1, got 0"):
         train_zoo.backward_batch(m, items, views, procs=0)
 

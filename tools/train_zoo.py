@@ -418,6 +418,7 @@ def backward_batch(
     tasks = [
         ([items[j] for j in share], [views[j] for j in share], torch.cat([weights[j] for j in share]), total)
         for share in shares(views, frames, model.grid**2, procs)
+        if share  # a batch of fewer items than processes leaves some out
     ]
     params = list(model.parameters())
     pending = []
