@@ -1,13 +1,15 @@
 """Seconds per training update of the zoo trainer (`tools/train_zoo.fit`'s loss, backward, AdamW step)
 with the LM in passes of similar lengths (`split` 2: `lm_split=2`, the trainer's default) against one padded
 pass (`inf`), with the LM's last layer at the target positions only (`lm_last_layer=targets`), and with that
-batch shared out to two processes of one thread each (`update_procs=2`), side by side on the same batches
-of expert goal rollouts, with `conf/train_zoo.yaml`'s model.
+batch shared out to two processes of one thread each (`update_procs=2`), and then without gradients through
+the memory frames' tower features (`memory_grad=false`), side by side on the same batches of expert goal
+rollouts, with `conf/train_zoo.yaml`'s model.
 
     python profiling/bench_train.py --episodes 8 --updates 10
 
 The settings alternate update by update on copies of one model (same weights, same batches, same
-pruned views), so they see the same data; the loss column checks that they compute the same loss.
+pruned views), so they see the same data; the loss column checks that the exact settings compute the
+same loss (the last one's gradient differs, so its weights, and after the first update its loss, drift).
 """
 
 from __future__ import annotations
@@ -31,11 +33,12 @@ from tools.train_zoo import _helper_start, backward_batch, optimiser, pruned_vie
 
 ROOT = Path(__file__).resolve().parents[1]
 ONE_PASS = "one pass (split inf)"
-SETTINGS = {  # name: (lm_split, lm_last_layer, update_procs)
-    "grouped (split 2)": (2.0, "all", 1),
-    ONE_PASS: (float("inf"), "all", 1),
-    "grouped, last layer at targets": (2.0, "targets", 1),
-    "grouped, targets, 2 processes": (2.0, "targets", 2),
+SETTINGS = {  # name: (lm_split, lm_last_layer, update_procs, memory_grad)
+    "grouped (split 2)": (2.0, "all", 1, True),
+    ONE_PASS: (float("inf"), "all", 1, True),
+    "grouped, last layer at targets": (2.0, "targets", 1, True),
+    "grouped, targets, 2 processes": (2.0, "targets", 2, True),
+    "grouped, targets, 2 processes, no memory-frame gradient": (2.0, "targets", 2, False),
 }
 
 
@@ -55,19 +58,21 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
     optims = {name: optimiser(m, cfg, updates + 1) for name, m in models.items()}
     stats = {name: {"seconds": 0.0, "loss": 0.0} for name in SETTINGS}
     rng = np.random.default_rng(seed)
-    helpers = max(procs for _, _, procs in SETTINGS.values()) - 1
+    helpers = max(s[2] for s in SETTINGS.values()) - 1
     with spawn_pool(helpers, _helper_start, (copy.deepcopy(model).train(),)) as pool:
         for step in range(updates + 1):
             batch = [items[i] for i in rng.permutation(len(items))[: int(cfg.batch_size)]]
             views = [
                 pruned_view(ro, t, model.window_size, model.grid**2, model.num_history, cfg, rng) for ro, t, _ in batch
             ]
-            for name, (split, last_layer, procs) in SETTINGS.items():
+            for name, (split, last_layer, procs, memory_grad) in SETTINGS.items():
                 m, (opt, sched) = models[name], optims[name]
                 torch.set_num_threads(threads if procs == 1 else 1)
                 start = time.perf_counter()
                 opt.zero_grad(set_to_none=True)
-                loss = backward_batch(m, batch, views, 1.0, split, last_layer, procs, pool if procs > 1 else None)
+                loss = backward_batch(
+                    m, batch, views, 1.0, split, last_layer, procs, pool if procs > 1 else None, memory_grad
+                )
                 opt.step()
                 sched.step()
                 if step:  # the first update warms up

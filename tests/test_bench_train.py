@@ -1,4 +1,4 @@
-"""The training-update benchmark: every LM setting computes the same loss; the table's ratios."""
+"""The training-update benchmark: every exact setting computes the same loss; the table's ratios."""
 
 import pytest
 from rendering import skip_unless_miniworld_renders
@@ -19,7 +19,8 @@ def test_every_setting_trains_on_the_same_batches_to_the_same_loss():
 
     skip_unless_miniworld_renders()
     stats = run(episodes=1, updates=2, image_size=56)
-    grouped, *others = stats.values()
-    assert len(others) == 3 and grouped["loss"] > 0
-    for s in others:
+    grouped, *exact, no_memory_grad = stats.values()
+    assert len(exact) == 3 and grouped["loss"] > 0
+    for s in exact:
         assert s["loss"] == pytest.approx(grouped["loss"], rel=1e-4) and s["seconds"] > 0
+    assert no_memory_grad["loss"] == pytest.approx(grouped["loss"], rel=0.05) and no_memory_grad["seconds"] > 0

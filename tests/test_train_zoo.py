@@ -369,6 +369,36 @@ def test_update_helpers_compute_their_shares_at_the_current_weights():
         torch.testing.assert_close(g[name], grad, rtol=1e-4, atol=1e-6, msg=name)
 
 
+def test_without_memory_gradients_only_the_current_frames_features_train_the_tower(monkeypatch):
+    """`memory_grad=false` (calls with 0, 4 and 2 memory frames, one pruned): the same loss, and every
+    gradient of a reference that encodes all frames at once and detaches the memory frames' features;
+    the same shared out to 2 processes. With memory gradients the tower's differ."""
+    m, items, _, _ = _calls_alone([3, 0])
+    rng = np.random.default_rng(7)
+    views = [None, None, [rng.permutation(64)[:6] for _ in range(3)]]
+    kw = dict(split=2.0, last_layer="targets")
+    with_memory, g_with = _gradients(m, items, views, **kw)
+    loss, g = _gradients(m, items, views, memory_grad=False, **kw)
+    shared, g_shared = _gradients(m, items, views, memory_grad=False, procs=2, **kw)
+
+    memory = torch.tensor([False] + [True] * 4 + [False] + [True] * 2 + [False])  # the frames in call order
+    encode = m.vision.encode
+    monkeypatch.setattr(
+        m.vision,
+        "encode",
+        lambda px: (lambda f: (torch.where(memory[:, None, None], f.detach(), f), None))(encode(px)[0]),
+    )
+    ref, g_ref = _gradients(m, items, views, **kw)
+    assert loss == pytest.approx(ref, rel=1e-5) and with_memory == pytest.approx(ref, rel=1e-5)
+    assert shared == pytest.approx(ref, rel=1e-5)
+    assert g.keys() == g_ref.keys() == g_shared.keys() == g_with.keys() and len(g_ref) > 40
+    for name, grad in g_ref.items():
+        torch.testing.assert_close(g[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+        torch.testing.assert_close(g_shared[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+    tower = [n for n in g_ref if n.startswith("vision.")]
+    assert tower and all(not torch.allclose(g_with[n], g_ref[n], rtol=1e-3, atol=1e-7) for n in tower[:4])
+
+
 def test_stop_weight_weighs_the_tokens_of_chunks_that_end_in_stop():
     m, items, alone, tokens = _calls_alone([0])
     with torch.no_grad():
@@ -721,6 +751,8 @@ def test_with_ema_the_averaged_weights_act_are_checked_and_saved(tmp_path, monke
         tz.train(_short_run_config(update_procs=0), tmp_path)
     with pytest.raises(ValueError, match=r"update_procs > 1 shares updates out to CPU processes; got device='cuda'"):
         tz.train(_short_run_config(update_procs=2, device="cuda"), tmp_path)
+    with pytest.raises(ValueError, match="memory_grad must be true or false, got 'no'"):
+        tz.train(_short_run_config(memory_grad="no"), tmp_path)
 
 
 def test_a_stage_without_updates_only_collects_rollouts_for_the_next(tmp_path, monkeypatch):

@@ -231,17 +231,20 @@ def target_logits(
     views=None,
     split: float = math.inf,
     last_layer: str = "all",
+    memory_grad: bool = True,
 ):
     """Teacher-forced logits `(T, V)` at the target positions of a batch of calls (memory + current
     frame) and the target ids `(T,)`; `views` (one per item, see `pruned_view`) keeps only those
     patches of a call's frames, at their unpruned positions when the model has `keep_positions`
     (as a pruned call at inference). The LM runs in passes of similar lengths (`groups`, `split`),
-    its last layer over every position or the targets only (`last_layer`, `_scored_logits`)."""
+    its last layer over every position or the targets only (`last_layer`, `_scored_logits`).
+    `memory_grad` False: the tower encodes the memory frames without gradient (`_tower`)."""
     if last_layer not in LAST_LAYER:
         raise ValueError(f"last_layer must be one of {LAST_LAYER}, got {last_layer!r}")
     frame_lists = [(memory_frames(t, model.num_history, model.window_size), t) for _, t, _ in items]
     pixels = to_pixels([ro.frames[i] for (ro, _, _), (hist, t) in zip(items, frame_lists) for i in [*hist, t]])
-    feats, _ = model.vision.encode(pixels.to(model.device))  # (F, N, Dv)
+    memory = [m for hist, _ in frame_lists for m in [True] * len(hist) + [False]]
+    feats = _tower(model, pixels.to(model.device), None if memory_grad else memory)  # (F, N, Dv)
     tokens = model.mm_projector(feats)  # (F, N, H)
     n = tokens.shape[1]
     emb = model.llm.get_input_embeddings()
@@ -272,6 +275,21 @@ def target_logits(
     parts = dict(zip(order, torch.cat(logits).split(counts)))  # each item's target logits
     by_item = [parts[i] for i in range(len(items))]
     return torch.cat(by_item), torch.cat([lab[lab != -100] for lab in labels])  # (T, V), (T,): item by item
+
+
+def _tower(model: StreamVLN, pixels: torch.Tensor, memory: list[bool] | None) -> torch.Tensor:
+    """The tower's features `(F, N, Dv)` of frames `(F, 3, S, S)`: all in one pass (`memory` None),
+    or the current frames with gradient and the memory ones (`memory[f]` True) without, in a second
+    pass under `no_grad` (their backward is ~2/3 of the tower's; the LM's gradient still reaches the
+    projector through them), put back in frame order."""
+    if memory is None or not any(memory):
+        return model.vision.encode(pixels)[0]
+    mask = torch.tensor(memory, device=pixels.device)
+    current = model.vision.encode(pixels[~mask])[0]  # (Fc, N, Dv)
+    with torch.no_grad():
+        past = model.vision.encode(pixels[mask])[0]  # (Fm, N, Dv)
+    order = torch.cat([torch.nonzero(~mask)[:, 0], torch.nonzero(mask)[:, 0]])  # frame of each row
+    return torch.cat([current, past])[torch.argsort(order)]
 
 
 def groups(seqs: list[torch.Tensor], split: float = math.inf) -> list[list[int]]:
@@ -320,13 +338,14 @@ def batch_loss(
     stop_weight: float = 1.0,
     split: float = math.inf,
     last_layer: str = "all",
+    memory_grad: bool = True,
 ) -> torch.Tensor:
     """Weighted mean next-token loss on the target tokens (`target_logits`): the tokens of chunks that
     end in STOP weigh `stop_weight`, the others 1 (1: the plain mean). STOP is one label in ~27 per
     expert episode and rarer still in DAgger rollouts that wander, so runs can drift to never stopping."""
     if not stop_weight > 0:
         raise ValueError(f"stop_weight must be > 0, got {stop_weight}")
-    logits, targets = target_logits(model, items, views, split, last_layer)
+    logits, targets = target_logits(model, items, views, split, last_layer, memory_grad)
     loss = F.cross_entropy(logits.float(), targets, reduction="none")  # (T,)
     if stop_weight == 1.0:
         return loss.mean()
@@ -351,8 +370,8 @@ def _share_grads(model: StreamVLN, task: tuple) -> tuple[float, np.ndarray, list
     """One share of a batch: its part of the batch loss, sum(w * loss) / `total` over its target tokens
     (`total`: the whole batch's weight), that part's gradient as one flat float32 vector (zeros where a
     parameter gets none) and which parameters get one."""
-    items, views, weights, total, split, last_layer = task
-    logits, targets = target_logits(model, items, views, split, last_layer)
+    items, views, weights, total, split, last_layer, memory_grad = task
+    logits, targets = target_logits(model, items, views, split, last_layer, memory_grad)
     loss = (weights.to(logits.device) * F.cross_entropy(logits.float(), targets, reduction="none")).sum() / total
     params = list(model.parameters())
     grads = torch.autograd.grad(loss, params, allow_unused=True)
@@ -397,6 +416,7 @@ def backward_batch(
     last_layer: str = "all",
     procs: int = 1,
     pool=None,
+    memory_grad: bool = True,
 ) -> float:
     """The gradient of `batch_loss` into the parameters' `.grad` (which must be cleared); returns the
     loss. `procs` > 1: data parallel, the same loss up to float rounding: the batch in `procs` shares
@@ -406,7 +426,7 @@ def backward_batch(
     if isinstance(procs, bool) or not isinstance(procs, int) or procs < 1:
         raise ValueError(f"procs must be an int >= 1, got {procs!r}")
     if procs == 1:
-        loss = batch_loss(model, items, views, stop_weight, split, last_layer)
+        loss = batch_loss(model, items, views, stop_weight, split, last_layer, memory_grad)
         loss.backward()
         return loss.item()
     if not stop_weight > 0:
@@ -421,15 +441,16 @@ def backward_batch(
         if share  # a batch of fewer items than processes leaves some out
     ]
     params = list(model.parameters())
+    passes = (split, last_layer, memory_grad)
     pending = []
     if pool is not None:
         now = torch.cat([p.detach().reshape(-1) for p in params]).cpu().numpy()
         pending = [
-            pool.apply_async(_helper_share, ((now, (_frames_only(model, it), v, w, tot, split, last_layer)),))
+            pool.apply_async(_helper_share, ((now, (_frames_only(model, it), v, w, tot, *passes)),))
             for it, v, w, tot in tasks[1:]
         ]
         tasks = tasks[:1]
-    results = [_share_grads(model, (*task, split, last_layer)) for task in tasks] + [job.get() for job in pending]
+    results = [_share_grads(model, (*task, *passes)) for task in tasks] + [job.get() for job in pending]
     flat = torch.from_numpy(results[0][1].copy())
     for _, grads, _ in results[1:]:
         flat += torch.from_numpy(grads)
@@ -485,6 +506,7 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
                 str(cfg.get("lm_last_layer", "all")),
                 procs,
                 pool,
+                bool(cfg.get("memory_grad", True)),
             )
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
@@ -675,6 +697,8 @@ def train(cfg: DictConfig, out: Path) -> dict:
         raise ValueError(f"ema must be in [0, 1) (0: off), got {decay}")
     if cfg.get("lm_last_layer", "all") not in LAST_LAYER:
         raise ValueError(f"lm_last_layer must be one of {LAST_LAYER}, got {cfg.lm_last_layer!r}")
+    if not isinstance(cfg.get("memory_grad", True), bool):
+        raise ValueError(f"memory_grad must be true or false, got {cfg.memory_grad!r}")
     state = resume_state(cfg, out) if cfg.get("resume", False) else None
     logger, step = _logger(cfg, out), [0]
     kept_state: dict = {}  # the weights last saved: a later stage starts from them
