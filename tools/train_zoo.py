@@ -422,7 +422,8 @@ def backward_batch(
     loss. `procs` > 1: data parallel, the same loss up to float rounding: the batch in `procs` shares
     of similar cost (`shares`), each share's part of the loss differentiated alone (`_share_grads`), the
     first here and the others by `pool`'s update helpers (`_helper_start`, one torch thread each) or,
-    without a pool, here in turn; the parts' gradients are summed in share order."""
+    without a pool, here in turn; the parts' gradients are summed in share order. `memory_grad`: as in
+    `target_logits`."""
     if isinstance(procs, bool) or not isinstance(procs, int) or procs < 1:
         raise ValueError(f"procs must be an int >= 1, got {procs!r}")
     if procs == 1:
