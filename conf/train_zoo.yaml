@@ -55,7 +55,8 @@ lm_last_layer: all         # where the LM's last layer runs: all (every position
 update_procs: 1            # processes that share each update's batch, one torch thread each (1: this process on `threads`,
                            # the shipped agent's; 2 on 2 cores: ~1.3x faster updates, the same loss up to float rounding)
 memory_grad: true          # gradients through the tower's features of the memory frames (true: the shipped agent's;
-                           # false: only the current frame's, ~1.2x faster updates; another gradient, another agent)
+                           # false: only the current frame's, ~1.2x faster updates, but in both runs so far the agent's
+                           # oracle - random gap collapsed, +11 and -1 SR points: not for benchmark agents, BENCHMARKS.md)
 lr: 2.0e-3
 weight_decay: 0.01
 eval_episodes: 100         # held-out episodes per check
