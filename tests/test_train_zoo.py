@@ -30,11 +30,14 @@ def test_fitting_two_calls_makes_the_agent_execute_them():
     m = StreamVLN.from_preset("zoo_miniworld", seed=1)
     before = batch_loss(m, [(ro, 0, [1, 1, 2, 3]), (ro, 4, [3, 3, 1, 0])]).item()
     cfg = OmegaConf.create({"batch_size": 2, "lr": 3e-3, "weight_decay": 0.0})
-    fit(m, [ro], 60, cfg, np.random.default_rng(0), lambda row: None, deadline=float("inf"))
+    assert fit(m, [ro], 60, cfg, np.random.default_rng(0), lambda row: None, deadline=float("inf")) == 60
     after = batch_loss(m, [(ro, 0, [1, 1, 2, 3]), (ro, 4, [3, 3, 1, 0])]).item()
     assert after < 0.05 * before
     m.reset(ro.instruction)
     assert [m.act(f) for f in frames[:8]] == [1, 1, 2, 3, 3, 3, 1, 0]
+    trained = {k: v.clone() for k, v in m.state_dict().items()}
+    assert fit(m, [ro], 5, cfg, np.random.default_rng(0), lambda row: None, deadline=0.0) == 0  # the budget is spent
+    assert all(torch.equal(v, m.state_dict()[k]) for k, v in trained.items())
 
 
 def test_an_averaged_model_takes_in_the_weights_after_every_update():
@@ -460,6 +463,8 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
     saved = json.loads((tmp_path / "train.json").read_text())
     assert [len(s["eval"]) for s in saved["stages"]] == [2] and saved["stages"] == report["stages"]
     assert saved["config"]["dagger_steps"] == 1
+    ran = [r["updates"] for r in saved["stages"][0]["eval"]]  # the updates run before each check
+    assert ran[0] >= 1 and ran[1] == 1
     phases = saved["phase_minutes"]  # where the run's time went
     assert list(phases) == ["rollouts", "updates", "checks"] and all(v > 0 for v in phases.values())
     assert sum(phases.values()) <= saved["minutes"]
@@ -705,8 +710,9 @@ def test_a_curriculum_goes_on_from_the_kept_round_with_each_stages_settings(tmp_
     def fit(model, *args, **kwargs):
         starts.append({k: v.clone() for k, v in model.state_dict().items()})
         datas.append(list(args[0]))
-        real_fit(model, *args, **kwargs)
+        ran = real_fit(model, *args, **kwargs)
         ends.append({k: v.clone() for k, v in model.state_dict().items()})
+        return ran
 
     monkeypatch.setattr(tz, "fit", fit)
     r2r = {"style": "r2r", "episodes": 2, "success_distance": 3.0, "max_steps": 8}
@@ -737,8 +743,9 @@ def test_with_ema_the_averaged_weights_act_are_checked_and_saved(tmp_path, monke
     )
 
     def fit(model, *args, **kwargs):
-        real_fit(model, *args, **kwargs)
+        ran = real_fit(model, *args, **kwargs)
         ends.append({k: v.clone() for k, v in model.state_dict().items()})
+        return ran
 
     monkeypatch.setattr(tz, "fit", fit)
     tz.train(_short_run_config(keep="last", ema=0.5, bc_epochs=0.5, dagger_steps=3), tmp_path)
@@ -765,7 +772,7 @@ def test_a_stage_without_updates_only_collects_rollouts_for_the_next(tmp_path, m
 
     def fit(model, *args, **kwargs):
         datas.append(list(args[0]))
-        real_fit(model, *args, **kwargs)
+        return real_fit(model, *args, **kwargs)
 
     monkeypatch.setattr(tz, "fit", fit)
     first = {"style": "goal", "episodes": 3, "bc_epochs": 0, "dagger_rounds": 0}

@@ -17,7 +17,7 @@ union; one cosine learning-rate cycle spans a stage's behaviour cloning and DAgg
 The teacher (`Teacher`) is the shortest-path expert made imitable: it stops well inside the success
 radius and, on object goals, searches by turning left until the goal object has been in view.
 Deterministic from `seed`; writes the checkpoint (StreamVLN release layout) and `train.json` (config,
-held-out checks, minutes in all and per phase) to `out`, curves to wandb (offline).
+held-out checks with the updates run before each, minutes in all and per phase) to `out`, curves to wandb (offline).
 """
 
 from __future__ import annotations
@@ -468,18 +468,19 @@ def optimiser(model, cfg, steps: int):
     return opt, torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=steps, pct_start=0.05)
 
 
-def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, optim=None, ema=None) -> None:
+def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, optim=None, ema=None) -> int:
     """`steps` updates on batches of the call samples in `data` (reshuffled passes), with `optim`
     (optimiser and schedule, continued across calls) or a fresh `optimiser(model, cfg, steps)`; an
     `averaged` model `ema` takes in the weights after every update. `cfg.update_procs` > 1: each
-    update's batch is shared out to that many processes of one torch thread each (`backward_batch`)."""
+    update's batch is shared out to that many processes of one torch thread each (`backward_batch`).
+    Returns the updates run (fewer than `steps` when `deadline` passes)."""
     if steps <= 0:
-        return
+        return 0
     items = [(ro, t, chunk) for ro in data for t, chunk in ro.calls]
     opt, sched = optim or optimiser(model, cfg, steps)
     procs = int(cfg.get("update_procs", 1))
     model.train()
-    order = []
+    order, done = [], 0
     with contextlib.ExitStack() as stack:
         pool = None
         if procs > 1:
@@ -514,10 +515,12 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
             sched.step()
             if ema is not None:
                 ema.update_parameters(model)
+            done += 1
             log({"loss": loss, "lr": sched.get_last_lr()[0]})
             if step % 50 == 0 or step == steps - 1:
                 print(f"  step {step + 1}/{steps} loss {loss:.3f} lr {sched.get_last_lr()[0]:.2e}", flush=True)
     model.eval()
+    return done
 
 
 _WORKER: dict = {}  # a worker's env, model copy and config (`Workers`)
@@ -825,11 +828,12 @@ def train(cfg: DictConfig, out: Path) -> dict:
             held_out = load_miniworld("val_unseen", skip + int(cfg.eval_episodes), stage.style)[skip:]
             if done is None:
                 trail[index] = {"policies": [], "picks": []}
+                ran = 0
                 if optim is not None:
                     with timed("updates"):
-                        fit(model, data, bc_steps, cfg, rng, log, deadline, optim, ema)
+                        ran = fit(model, data, bc_steps, cfg, rng, log, deadline, optim, ema)
                 with timed("checks"):
-                    rounds = [evaluate(policy, workers, held_out)]  # round 0: behaviour cloning
+                    rounds = [{**evaluate(policy, workers, held_out), "updates": ran}]  # round 0: behaviour cloning
                 checkpoint(index, stage.style, rounds, data, policy, ema, optim)
             else:  # go on from the state after check `done`
                 model.load_state_dict(state["model"])
@@ -854,9 +858,9 @@ def train(cfg: DictConfig, out: Path) -> dict:
                     data += workers.map(policy, dagger_tasks(cfg, episodes, picks, index, r, search, model.grid))
                 collect_s = time.time() - begun
                 with timed("updates"):
-                    fit(model, data, steps, cfg, rng, log, deadline, optim, ema)
+                    ran = fit(model, data, steps, cfg, rng, log, deadline, optim, ema)
                 with timed("checks"):
-                    rounds.append(evaluate(policy, workers, held_out))
+                    rounds.append({**evaluate(policy, workers, held_out), "updates": ran})
                 checkpoint(index, stage.style, rounds, data, policy, ema, optim)
             model.load_state_dict(kept_state)  # `keep: best`: the next stage goes on from the kept round
             if cfg.get("replay", False):
