@@ -1,20 +1,22 @@
 """Seconds per training update of the zoo trainer (`tools/train_zoo.fit`'s loss, backward, AdamW step)
 with the LM in passes of similar lengths (`split` 2: `lm_split=2`, the trainer's default) against one padded
 pass (`inf`), with the LM's last layer at the target positions only (`lm_last_layer=targets`), and with that
-batch shared out to two processes of one thread each (`update_procs=2`), and then without gradients through
-the memory frames' tower features (`memory_grad=false`), side by side on the same batches of expert goal
-rollouts, with `conf/train_zoo.yaml`'s model.
+batch shared out to two processes of one thread each (`update_procs=2`), then without gradients through
+the memory frames' tower features (`memory_grad=false`), and with one memory frame a call instead of the
+config's (`model.num_history=1`), side by side on the same batches of expert goal rollouts, with
+`conf/train_zoo.yaml`'s model.
 
     python profiling/bench_train.py --episodes 8 --updates 10
 
 The settings alternate update by update on copies of one model (same weights, same batches, same
 pruned views), so they see the same data; the loss column checks that the exact settings compute the
-same loss (the last one's gradient differs, so its weights, and after the first update its loss, drift).
+same loss (the last two compute another gradient or see fewer frames, so their losses differ).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import sys
 import time
@@ -33,19 +35,21 @@ from tools.train_zoo import _helper_start, backward_batch, optimiser, pruned_vie
 
 ROOT = Path(__file__).resolve().parents[1]
 ONE_PASS = "one pass (split inf)"
-SETTINGS = {  # name: (lm_split, lm_last_layer, update_procs, memory_grad)
-    "grouped (split 2)": (2.0, "all", 1, True),
-    ONE_PASS: (float("inf"), "all", 1, True),
-    "grouped, last layer at targets": (2.0, "targets", 1, True),
-    "grouped, targets, 2 processes": (2.0, "targets", 2, True),
-    "grouped, targets, 2 processes, no memory-frame gradient": (2.0, "targets", 2, False),
+SETTINGS = {  # name: (lm_split, lm_last_layer, update_procs, memory_grad, memory frames a call; None: the config's)
+    "grouped (split 2)": (2.0, "all", 1, True, None),
+    ONE_PASS: (float("inf"), "all", 1, True, None),
+    "grouped, last layer at targets": (2.0, "targets", 1, True, None),
+    "grouped, targets, 2 processes": (2.0, "targets", 2, True, None),
+    "grouped, targets, 2 processes, no memory-frame gradient": (2.0, "targets", 2, False, None),
+    "grouped, targets, 2 processes, 1 memory frame": (2.0, "targets", 2, True, 1),
 }
 
 
 def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = None, threads: int = 2) -> dict:
     """Per setting: mean seconds per update and mean loss over `updates` batches (after one warm-up);
     `image_size` over the recipe's (tests). One-process settings use `threads` torch threads; with
-    `update_procs` processes each has one (the helpers wait in a pool while the others run)."""
+    `update_procs` processes each has one (the helpers wait in pools, one per memory-frame count, while
+    the others run). Each update's views draw the same prune choices for every memory-frame count."""
     cfg = OmegaConf.load(ROOT / "conf" / "train_zoo.yaml")
     model = recipe_model(cfg, seed, None if image_size is None else {"image_size": image_size})
     env = MiniWorldVLN(image_size=model.vision.config.image_size, success_distance=1.0, max_steps=int(cfg.max_steps))
@@ -54,25 +58,32 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
         for i, e in enumerate(load_miniworld("train", episodes, "goal"))
     ]
     items = [(ro, t, chunk) for ro in data for t, chunk in ro.calls]
-    models = {name: copy.deepcopy(model).train() for name in SETTINGS}
+    models = {name: recipe_copy(model, h or model.num_history) for name, (*_, h) in SETTINGS.items()}
+    histories = sorted({m.num_history for m in models.values()})
     optims = {name: optimiser(m, cfg, updates + 1) for name, m in models.items()}
     stats = {name: {"seconds": 0.0, "loss": 0.0} for name in SETTINGS}
     rng = np.random.default_rng(seed)
     helpers = max(s[2] for s in SETTINGS.values()) - 1
-    with spawn_pool(helpers, _helper_start, (copy.deepcopy(model).train(),)) as pool:
+    with contextlib.ExitStack() as stack:
+        pools = {
+            h: stack.enter_context(spawn_pool(helpers, _helper_start, (recipe_copy(model, h),))) for h in histories
+        }
         for step in range(updates + 1):
             batch = [items[i] for i in rng.permutation(len(items))[: int(cfg.batch_size)]]
-            views = [
-                pruned_view(ro, t, model.window_size, model.grid**2, model.num_history, cfg, rng) for ro, t, _ in batch
-            ]
-            for name, (split, last_layer, procs, memory_grad) in SETTINGS.items():
+            views = {
+                h: [
+                    pruned_view(ro, t, model.window_size, model.grid**2, h, cfg, np.random.default_rng([seed, step, j]))
+                    for j, (ro, t, _) in enumerate(batch)
+                ]
+                for h in histories
+            }
+            for name, (split, last_layer, procs, memory_grad, _) in SETTINGS.items():
                 m, (opt, sched) = models[name], optims[name]
                 torch.set_num_threads(threads if procs == 1 else 1)
                 start = time.perf_counter()
                 opt.zero_grad(set_to_none=True)
-                loss = backward_batch(
-                    m, batch, views, 1.0, split, last_layer, procs, pool if procs > 1 else None, memory_grad
-                )
+                pool = pools[m.num_history] if procs > 1 else None
+                loss = backward_batch(m, batch, views[m.num_history], 1.0, split, last_layer, procs, pool, memory_grad)
                 opt.step()
                 sched.step()
                 if step:  # the first update warms up
@@ -80,6 +91,13 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
                     stats[name]["loss"] += loss / updates
     torch.set_num_threads(threads)
     return stats
+
+
+def recipe_copy(model, history: int):
+    """A training copy of `model` with `history` memory frames a call (an update helper's model)."""
+    m = copy.deepcopy(model).train()
+    m.num_history = history
+    return m
 
 
 def table(stats: dict) -> str:

@@ -19,8 +19,10 @@ def test_every_setting_trains_on_the_same_batches_to_the_same_loss():
 
     skip_unless_miniworld_renders()
     stats = run(episodes=1, updates=2, image_size=56)
-    grouped, *exact, no_memory_grad = stats.values()
+    grouped, *exact, no_memory_grad, one_frame = stats.values()
     assert len(exact) == 3 and grouped["loss"] > 0
     for s in exact:
         assert s["loss"] == pytest.approx(grouped["loss"], rel=1e-4) and s["seconds"] > 0
     assert no_memory_grad["loss"] == pytest.approx(grouped["loss"], rel=0.05) and no_memory_grad["seconds"] > 0
+    assert one_frame["loss"] != pytest.approx(grouped["loss"], rel=1e-4)  # it sees fewer frames
+    assert one_frame["loss"] == pytest.approx(grouped["loss"], rel=0.2) and one_frame["seconds"] > 0
