@@ -16,7 +16,7 @@ llm:                       # LM shape over the preset's (null: the preset's 128 
 model:                     # backend settings over the preset's (null: the preset's)
   vision_window: 1         # int: tower attention within that many patch rows / columns (0: each patch alone;
                            # 1 with 2 layers: a token sees the 5 x 5 patches around it)
-  num_history: 2           # memory frames a call (the preset's 4)
+  num_history: 2           # memory frames a call (the preset's 4; 1: ~0.69x the update time, BENCHMARKS.md session 31)
 env:                       # MiniWorldVLN settings over its defaults (null: the env's)
   camera_height: null      # m (the env's 1.25)
   hfov: null               # degrees, square frames (the env's 79)

@@ -94,7 +94,7 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
 
 
 def recipe_copy(model, history: int):
-    """A training copy of `model` with `history` memory frames a call (an update helper's model)."""
+    """A training copy of `model` with `history` memory frames a call (a setting's or an update helper's)."""
     m = copy.deepcopy(model).train()
     m.num_history = history
     return m
