@@ -16,8 +16,9 @@ probability `beta`), labels the visited call states with the expert's chunk and 
 union; one cosine learning-rate cycle spans a stage's behaviour cloning and DAgger updates.
 The teacher (`Teacher`) is the shortest-path expert made imitable: it stops well inside the success
 radius and, on object goals, searches by turning left until the goal object has been in view.
-Deterministic from `seed`; writes the checkpoint (StreamVLN release layout) and `train.json` (config,
-held-out checks with the updates run before each, minutes in all and per phase) to `out`, curves to wandb (offline).
+Deterministic from `seed` on one machine (another CPU may round differently); writes the checkpoint
+(StreamVLN release layout) and `train.json` (config, held-out checks with the updates run before each,
+minutes in all and per phase) to `out`, curves to wandb (offline).
 """
 
 from __future__ import annotations
