@@ -1,6 +1,6 @@
 # python tools/train_zoo.py  (the model-zoo agent; see tools/train_zoo.py)
 preset: zoo_miniworld
-# The defaults train the shipped agent (zoo/streamvln_zoo_miniworld/README.md): 103-107 min on 2 CPU cores.
+# The defaults train the shipped agent (zoo/streamvln_zoo_miniworld/README.md): 71 min on 2 CPU cores.
 defaults:
   - override hydra/job_logging: stdout   # progress goes to stdout; no empty train_zoo.log in `out`
   - _self_
@@ -16,7 +16,7 @@ llm:                       # LM shape over the preset's (null: the preset's 128 
 model:                     # backend settings over the preset's (null: the preset's)
   vision_window: 1         # int: tower attention within that many patch rows / columns (0: each patch alone;
                            # 1 with 2 layers: a token sees the 5 x 5 patches around it)
-  num_history: 2           # memory frames a call (the preset's 4; 1: ~0.69x the update time, BENCHMARKS.md session 31)
+  num_history: 1           # memory frames a call (the preset's 4; the shipped agent's 1: ~0.7x the update time of 2)
 env:                       # MiniWorldVLN settings over its defaults (null: the env's)
   camera_height: null      # m (the env's 1.25)
   hfov: null               # degrees, square frames (the env's 79)
@@ -38,34 +38,34 @@ success_distance: 1.0      # for the held-out checks during training (goal episo
 bc_epochs: 1               # passes over the expert rollouts
 dagger_rounds: 3
 dagger_episodes: 300
-dagger_steps: 850          # updates per DAgger round, on the union of all rollouts so far
+dagger_steps: 425          # updates per DAgger round, on the union of all rollouts so far
 beta: 0.3                  # expert's share of executed actions in DAgger rollouts
 prune_fraction: 0.5        # share of training calls that see only some patches per frame (at their unpruned
 prune_ratios: [0.8, 0.9]   # positions): the goal object's patches, then random ones, at one of these ratios
 rollout_views: 0.3         # share of DAgger rollouts in which the agent acts on such views in every call (so the
                            # teacher labels the states an agent seeing few tokens reaches)
 stop_weight: 1.0           # loss weight of the target tokens of chunks that end in STOP (1: the shipped agent's)
-batch_size: 32
+batch_size: 64             # samples per update (BC runs bc_epochs x its samples / batch_size updates)
 ema: 0.0                   # > 0: DAgger rollouts, held-out checks and the saved weights use an exponential moving
                            # average of the weights, this decay per update (0: the trained weights, the shipped agent's)
 lm_split: 2                # LM passes per batch: a new pass for calls under 1/lm_split of its longest (the shipped agent's;
                            # ~1.35x faster updates than .inf, one padded pass, with the same losses up to float rounding)
-lm_last_layer: all         # where the LM's last layer runs: all (every position; the shipped agent's) | targets (only at
-                           # the target positions the loss reads: ~1.2x faster updates, the same math up to float rounding)
-update_procs: 1            # processes that share each update's batch, one torch thread each (1: this process on `threads`,
-                           # the shipped agent's; 2 on 2 cores: ~1.3x faster updates, the same loss up to float rounding)
+lm_last_layer: targets     # where the LM's last layer runs: all (every position) | targets (only at the target positions
+                           # the loss reads, the shipped agent's: ~1.2x faster updates, the same math up to float rounding)
+update_procs: 2            # processes that share each update's batch, one torch thread each (1: this process on `threads`;
+                           # 2 on 2 cores, the shipped agent's: ~1.3x faster updates, the same loss up to float rounding)
 memory_grad: true          # gradients through the tower's features of the memory frames (true: the shipped agent's;
                            # false: only the current frame's, ~1.2x faster updates, but in both runs so far the agent's
                            # oracle - random gap collapsed, +11 and -1 SR points: not for benchmark agents, BENCHMARKS.md)
-lr: 2.0e-3
+lr: 1.0e-3
 weight_decay: 0.01
-eval_episodes: 100         # held-out episodes per check
+eval_episodes: 300         # held-out episodes per check
 eval_skip: 300             # held-out checks on val_unseen episodes after these (zoo_sanity, Table I use them)
 keep: best                 # best: save the best held-out round's weights (ties: the later); last: every round's
 threads: 2                 # torch threads of the training process
 workers: 2                 # processes for rollouts and held-out checks (one thread each); 1: in this process
 device: cpu                # training device (rollout workers always run on the CPU)
-max_minutes: 150           # this process's wall-clock budget: updates stop at it; no DAgger round starts that could
+max_minutes: 88            # this process's wall-clock budget: updates stop at it; no DAgger round starts that could
                            # not collect in time
 resume: false              # true: go on from the last held-out check of the run in `out` (its resume.pt; same settings,
                            # up to out, max_minutes, tracker, workers, threads, device)

@@ -469,7 +469,7 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
     assert list(phases) == ["rollouts", "updates", "checks"] and all(v > 0 for v in phases.values())
     assert sum(phases.values()) <= saved["minutes"]
     model = StreamVLN.from_pretrained(str(tmp_path), dtype="float32")
-    assert (model.grid, model.window_size, model.num_history, model.vision.window) == (12, 4, 2, 1)
+    assert (model.grid, model.window_size, model.num_history, model.vision.window) == (12, 4, 1, 1)
     assert (model.vision.config.num_hidden_layers, model.vision.config.hidden_size) == (2, 128)
     assert model.keep_positions is True
     before = {k: v.clone() for k, v in model.state_dict().items()}
@@ -832,6 +832,6 @@ def test_resuming_with_other_settings_names_them(tmp_path):
 
     cfg = _short_run_config(dagger_rounds=0)
     torch.save({"config": OmegaConf.to_container(cfg)}, tmp_path / "resume.pt")
-    cfg.merge_with({"resume": True, "lr": 1e-3, "workers": 2})
-    with pytest.raises(ValueError, match=r"resume=true: lr=0.001 \(saved 0.002\) differ from the run saved in"):
+    cfg.merge_with({"resume": True, "lr": 5e-4, "workers": 2})
+    with pytest.raises(ValueError, match=r"resume=true: lr=0.0005 \(saved 0.001\) differ from the run saved in"):
         tz.train(cfg, tmp_path)

@@ -14,7 +14,7 @@ def test_the_zoo_agent_loads_with_its_preset_shapes_and_reaches_recorded_goals()
     from eval.run import run_episode
 
     model = StreamVLN.from_pretrained(str(ZOO), dtype="float32")
-    assert (model.grid, model.window_size, model.num_history, model.spatial_pool) == (12, 4, 2, "none")
+    assert (model.grid, model.window_size, model.num_history, model.spatial_pool) == (12, 4, 1, "none")
     assert (model.vision.window, model.keep_positions, model.vision.config.image_size) == (1, True, 168)
     assert (model.vision.config.hidden_size, model.vision.config.num_hidden_layers) == (128, 2)
     skip_unless_miniworld_renders()

@@ -11,5 +11,5 @@ DEVICE=${DEVICE:-cuda}   # a dry run of the mechanics on a CPU: DEVICE=cpu bash 
 mkdir -p "$OUT"
 export PYGLET_HEADLESS=true WANDB_MODE=offline
 WORKERS=$(( $(nproc) > 3 ? $(nproc) - 2 : 1 ))
-python tools/train_zoo.py out="$OUT/zoo" device="$DEVICE" workers="$WORKERS" batch_size=128 lr=4e-3 \
-  dagger_steps=213 max_minutes=8 "$@" 2>&1 | grep -v "num_samples" | tee "$OUT/train_zoo_gpu.log"
+python tools/train_zoo.py out="$OUT/zoo" device="$DEVICE" workers="$WORKERS" update_procs=1 batch_size=256 lr=2e-3 \
+  dagger_steps=106 max_minutes=8 "$@" 2>&1 | grep -v "num_samples" | tee "$OUT/train_zoo_gpu.log"
