@@ -39,9 +39,9 @@ def test_efficiency_table_runs_and_writes_all_formats(tmp_path):
 
 
 def test_efficiency_table_of_a_checkpoint_uses_its_architecture(tmp_path):
-    """`model.checkpoint=` profiles the trained weights (the shipped zoo agent: 12 x 12 patches, 2 memory
-    frames), not the preset's random model (8 x 8 patches, 4 memory frames)."""
+    """`model.checkpoint=` profiles the trained weights (the shipped zoo agent: 12 x 12 patches, 1 memory
+    frame), not the preset's random model (8 x 8 patches, 4 memory frames)."""
     rows = _profile(tmp_path, "model.checkpoint=zoo/streamvln_zoo_miniworld", "pruners=[none,ours]")
-    assert [int(r["visual_tokens"]) for r in rows] == [3 * 144, 3 * 14]  # current + 2 memory frames
+    assert [int(r["visual_tokens"]) for r in rows] == [2 * 144, 2 * 14]  # current + 1 memory frame
     assert "checkpoint=zoo/streamvln_zoo_miniworld" in (tmp_path / "efficiency.md").read_text()
     assert 0 < float(rows[1]["tflops"]) < float(rows[0]["tflops"])

@@ -21,4 +21,4 @@ def test_the_zoo_agent_loads_with_its_preset_shapes_and_reaches_recorded_goals()
     env = MiniWorldVLN(image_size=168, success_distance=1.0, max_steps=120)
     episodes = load_miniworld("val_unseen", 4, "goal")
     records = [run_episode(model, env, e) for e in episodes]
-    assert sum(r["success"] for r in records) >= 2  # episodes 1 and 3 here; random weights reach none
+    assert sum(r["success"] for r in records) >= 2  # episodes 0 and 3 here; random weights reach none
