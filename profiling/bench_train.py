@@ -2,9 +2,9 @@
 with the LM in passes of similar lengths (`split` 2: `lm_split=2`, the trainer's default) against one padded
 pass (`inf`), with the LM's last layer at the target positions only (`lm_last_layer=targets`), and with that
 batch shared out to two processes of one thread each (`update_procs=2`), then without gradients through
-the memory frames' tower features (`memory_grad=false`), and with one memory frame a call instead of the
-config's (`model.num_history=1`), side by side on the same batches of expert goal rollouts, with
-`conf/train_zoo.yaml`'s model.
+the memory frames' tower features (`memory_grad=false`), all with two memory frames a call, and with one
+(`model.num_history=1`, the trainer's default), side by side on the same batches of expert goal rollouts,
+with `conf/train_zoo.yaml`'s model and batch size.
 
     python profiling/bench_train.py --episodes 8 --updates 10
 
@@ -35,12 +35,12 @@ from tools.train_zoo import _helper_start, backward_batch, optimiser, pruned_vie
 
 ROOT = Path(__file__).resolve().parents[1]
 ONE_PASS = "one pass (split inf)"
-SETTINGS = {  # name: (lm_split, lm_last_layer, update_procs, memory_grad, memory frames a call; None: the config's)
-    "grouped (split 2)": (2.0, "all", 1, True, None),
-    ONE_PASS: (float("inf"), "all", 1, True, None),
-    "grouped, last layer at targets": (2.0, "targets", 1, True, None),
-    "grouped, targets, 2 processes": (2.0, "targets", 2, True, None),
-    "grouped, targets, 2 processes, no memory-frame gradient": (2.0, "targets", 2, False, None),
+SETTINGS = {  # name: (lm_split, lm_last_layer, update_procs, memory_grad, memory frames a call)
+    "grouped (split 2)": (2.0, "all", 1, True, 2),
+    ONE_PASS: (float("inf"), "all", 1, True, 2),
+    "grouped, last layer at targets": (2.0, "targets", 1, True, 2),
+    "grouped, targets, 2 processes": (2.0, "targets", 2, True, 2),
+    "grouped, targets, 2 processes, no memory-frame gradient": (2.0, "targets", 2, False, 2),
     "grouped, targets, 2 processes, 1 memory frame": (2.0, "targets", 2, True, 1),
 }
 
@@ -58,7 +58,7 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
         for i, e in enumerate(load_miniworld("train", episodes, "goal"))
     ]
     items = [(ro, t, chunk) for ro in data for t, chunk in ro.calls]
-    models = {name: recipe_copy(model, h or model.num_history) for name, (*_, h) in SETTINGS.items()}
+    models = {name: recipe_copy(model, h) for name, (*_, h) in SETTINGS.items()}
     histories = sorted({m.num_history for m in models.values()})
     optims = {name: optimiser(m, cfg, updates + 1) for name, m in models.items()}
     stats = {name: {"seconds": 0.0, "loss": 0.0} for name in SETTINGS}
