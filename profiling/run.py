@@ -217,7 +217,7 @@ def write_tables(rows: list[dict], out: Path, header: str) -> str:
     cols += ["visual_tokens", "prompt_tokens", "latency_vs_none", "tflops_vs_none"]
     fmt = {
         "fps": "{:.2f}",
-        "tflops": "{:.3f}",
+        "tflops": "{:.3g}",  # 3 significant digits: the embedded agent runs ~5e-4 TFLOPs a step
         "latency_ms": "{:.1f}",
         "p90_ms": "{:.1f}",
         "prefill_ms": "{:.1f}",

@@ -45,3 +45,14 @@ def test_efficiency_table_of_a_checkpoint_uses_its_architecture(tmp_path):
     assert [int(r["visual_tokens"]) for r in rows] == [2 * 144, 2 * 14]  # current + 1 memory frame
     assert "checkpoint=zoo/streamvln_zoo_miniworld" in (tmp_path / "efficiency.md").read_text()
     assert 0 < float(rows[1]["tflops"]) < float(rows[0]["tflops"])
+
+
+def test_efficiency_markdown_keeps_small_tflops_readable(tmp_path):
+    """A step of the embedded agent (~5e-4 TFLOPs) does not print as 0.000; a real one keeps 3 digits."""
+    from profiling.run import write_tables
+
+    row = dict(method="none", ratio=0.9, fps=34.0, latency_ms=29.4, p90_ms=32.2, prefill_ms=15.6, decode_ms=6.2)
+    row |= dict(pruner_ms=None, visual_tokens=288, prompt_tokens=449, latency_vs_none=1.0, tflops_vs_none=1.0)
+    md = write_tables([{**row, "tflops": 0.000551174656}, {**row, "tflops": 12.3456}], tmp_path, "h")
+    lines = md.splitlines()
+    assert "| 0.000551 |" in lines[-2] and "| 12.3 |" in lines[-1]
