@@ -421,7 +421,8 @@ def _recipe_file():
 
 
 def _short_run_config(**settings):
-    """conf/train_zoo.yaml shrunk to a run of seconds: behaviour cloning and one DAgger round."""
+    """conf/train_zoo.yaml shrunk to a run of seconds: behaviour cloning and one DAgger round, updates in
+    this process (`update_procs: 1`; starting the shipped recipe's 2 update processes takes ~7 s a run)."""
     _goal_env()  # skips without MiniWorld rendering
     cfg = _recipe_file()
     cfg.merge_with(
@@ -437,6 +438,7 @@ def _short_run_config(**settings):
             "batch_size": 4,
             "threads": 1,
             "workers": 1,
+            "update_procs": 1,
             "tracker": "none",
             **settings,
         }
@@ -458,7 +460,7 @@ def test_the_composed_trainer_config_logs_to_stdout_only_and_is_the_file_without
 def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
     from tools.train_zoo import train
 
-    cfg = _short_run_config()  # the shipped recipe's settings: pruned views (prune_fraction 0.5) too
+    cfg = _short_run_config(update_procs=2)  # the shipped recipe's settings: pruned views, 2 update processes
     report = train(cfg, tmp_path)
     saved = json.loads((tmp_path / "train.json").read_text())
     assert [len(s["eval"]) for s in saved["stages"]] == [2] and saved["stages"] == report["stages"]
