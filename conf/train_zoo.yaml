@@ -53,7 +53,7 @@ lm_split: 2                # LM passes per batch: a new pass for calls under 1/l
 lm_last_layer: targets     # where the LM's last layer runs: all (every position) | targets (only at the target positions
                            # the loss reads, the shipped agent's: ~1.2x faster updates, the same math up to float rounding)
 update_procs: 2            # processes that share each update's batch, one torch thread each (1: this process on `threads`;
-                           # 2 on 2 cores, the shipped agent's: ~1.3x faster updates, the same loss up to float rounding)
+                           # 2 on 2 cores, the shipped agent's: ~1.15x faster updates, the same loss up to float rounding)
 memory_grad: true          # gradients through the tower's features of the memory frames (true: the shipped agent's;
                            # false: only the current frame's, ~1.2x faster updates, but in both runs so far the agent's
                            # oracle - random gap collapsed, +11 and -1 SR points: not for benchmark agents, BENCHMARKS.md)
