@@ -1,5 +1,9 @@
-"""VLN-CE episode readers: R2R (`R2R_VLNCE_v1-3_preprocessed`) and RxR (`RxR_VLNCE_v0`), plain or
-gzipped JSON, with the `_gt` files (dense reference locations for nDTW)."""
+"""Datasets: VLN-CE episode readers (R2R `R2R_VLNCE_v1-3_preprocessed`, RxR `RxR_VLNCE_v0`, plain or gzipped
+JSON, with the `_gt` files: dense reference locations for nDTW) and the dataset loader registry.
+
+A dataset config (`conf/dataset/<name>.yaml`) names its loader in `loader` (default: its `name`);
+`load_dataset(cfg)` calls it, `list_datasets()` names the loaders, `register_dataset(name)` adds one.
+Paths in dataset configs are relative to the project root."""
 
 from __future__ import annotations
 
@@ -7,8 +11,11 @@ import gzip
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
+
+from .paths import ROOT
 
 VLNCE_HELP = "download the VLN-CE episodes (github.com/jacobkrantz/VLN-CE, 'Data') into data_root"
 
@@ -101,3 +108,65 @@ def rxr_files(data_root: str | Path, split: str, role: str = "guide") -> tuple[P
         raise ValueError(f"role must be 'guide' or 'follower', got {role!r}")
     base = Path(data_root) / "RxR_VLNCE_v0" / split
     return base / f"{split}_{role}.json.gz", base / f"{split}_{role}_gt.json.gz"
+
+
+DATASETS: dict[str, Callable[[dict], list[Episode]]] = {}
+
+
+def register_dataset(name: str):
+    """Function decorator: register `loader(cfg: dict) -> list[Episode]` under `name`."""
+
+    def wrap(fn: Callable[[dict], list[Episode]]) -> Callable[[dict], list[Episode]]:
+        if name in DATASETS:
+            raise ValueError(f"dataset loader {name!r} is already registered")
+        DATASETS[name] = fn
+        return fn
+
+    return wrap
+
+
+def list_datasets() -> list[str]:
+    return sorted(DATASETS)
+
+
+def load_dataset(cfg) -> list[Episode]:
+    """Episodes of a dataset config (a dict or DictConfig with `name` and optionally `loader`)."""
+    cfg = dict(cfg)
+    loader = cfg.get("loader") or cfg["name"]
+    if loader not in DATASETS:
+        raise KeyError(
+            f"dataset {cfg['name']!r}: unknown loader {loader!r}; valid loaders: {', '.join(list_datasets())}"
+        )
+    return DATASETS[loader](cfg)
+
+
+def _languages(cfg: dict) -> tuple[str, ...] | None:
+    return tuple(cfg["languages"]) if cfg.get("languages") else None
+
+
+@register_dataset("r2r")
+def r2r(cfg: dict) -> list[Episode]:
+    """R2R-CE `split` under `data_root`."""
+    return load_episodes(*r2r_files(ROOT / cfg["data_root"], cfg["split"]))
+
+
+@register_dataset("rxr")
+def rxr(cfg: dict) -> list[Episode]:
+    """RxR-CE `split` / `role` under `data_root`, filtered to `languages`."""
+    path, gt = rxr_files(ROOT / cfg["data_root"], cfg["split"], cfg["role"])
+    return load_episodes(path, gt, languages=_languages(cfg))
+
+
+@register_dataset("vlnce_file")
+def vlnce_file(cfg: dict) -> list[Episode]:
+    """One VLN-CE episode file `path` (and its `gt_path`), filtered to `languages`."""
+    gt = ROOT / cfg["gt_path"] if cfg.get("gt_path") else None
+    return load_episodes(ROOT / cfg["path"], gt, _languages(cfg))
+
+
+@register_dataset("miniworld")
+def miniworld(cfg: dict) -> list[Episode]:
+    """Generated MiniWorld episodes: `count` of `split` in `style` (goal, r2r or rxr)."""
+    from .envs.miniworld import load_miniworld
+
+    return load_miniworld(cfg["split"], int(cfg["count"]), cfg["style"])

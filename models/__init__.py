@@ -1,22 +1,24 @@
-"""Model backends: VLN agents whose visual tokens a pruner selects (see DESIGN.md).
+"""Model backends: VLN agents whose visual tokens a pruner selects, behind one contract (`models.base.Backend`).
 
-`build_backend(name, **cfg)` makes one; `list_backends()` names them.
+`build_backend(name, **cfg)` makes one from a preset, `backend_class(name)` gives its class
+(`from_pretrained` for checkpoints), `list_backends()` names them; `register_backend(name)` adds one.
 """
 
 from __future__ import annotations
 
+from . import navila, streamvln  # noqa: F401  (registers)
+from .base import Backend, CallRecord, EpisodeState, backend_class, build_backend, list_backends, register_backend
 from .navila import NaVILA
 from .streamvln import StreamVLN
 
-BACKENDS = {"navila": NaVILA, "streamvln": StreamVLN}
-
-
-def list_backends() -> list[str]:
-    return sorted(BACKENDS)
-
-
-def build_backend(name: str, preset: str = "tiny", **cfg):
-    """A backend by registry name, random-init from a preset (checkpoint loading: `from_pretrained`)."""
-    if name not in BACKENDS:
-        raise KeyError(f"unknown backend {name!r}; valid names: {', '.join(list_backends())}")
-    return BACKENDS[name].from_preset(preset, **cfg)
+__all__ = [
+    "Backend",
+    "CallRecord",
+    "EpisodeState",
+    "NaVILA",
+    "StreamVLN",
+    "backend_class",
+    "build_backend",
+    "list_backends",
+    "register_backend",
+]

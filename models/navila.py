@@ -17,7 +17,9 @@ Pruning acts on the 196 post-projector tokens per frame; the attention signal is
 
 from __future__ import annotations
 
+import json
 import re
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -34,9 +36,11 @@ from .checkpoints import (
     read_config,
     read_safetensors,
     seeded,
+    write_safetensors,
 )
+from .base import Backend, CallRecord, register_backend
 from .frames import FrameCache
-from .llm import LayerwiseLM, check_llm_pruner
+from .llm import LayerwiseLM
 from .tokenizer import build_tiny_tokenizer
 from .vision import SiglipTower
 
@@ -152,11 +156,11 @@ class DownsampleProjector(nn.Module):
         return self.layers(downsample_2x2(x))
 
 
-class NaVILA(nn.Module):
-    """The NaVILA agent: `reset(instruction)` then `act(rgb) -> action id` every step."""
+@register_backend("navila")
+class NaVILA(Backend):
+    """The NaVILA agent: `reset(instruction)` then `act(rgb) -> action id` every step (NaVILA never clears
+    its action queue; here each episode starts empty)."""
 
-    # the attributes one episode owns (with `runner.next_position`): what a server swaps per session
-    EPISODE_STATE = ("instruction", "queue", "frames", "last_call", "last_logits")
     MODEL_CACHES = ("_black_tokens",)  # the same for every episode: a black padding frame's features
 
     def __init__(
@@ -261,31 +265,45 @@ class NaVILA(nn.Module):
         materialize_buffers(model)
         return model.to(device).eval()
 
-    @property
-    def device(self) -> torch.device:
-        return self.llm.device
+    def save_pretrained(self, folder: str | Path, max_shard_bytes: int = 2**30) -> None:
+        """Write the released NaVILA layout: `config.json` plus `llm/` (Llama weights and tokenizer),
+        `vision_tower/` and `mm_projector/` (`layers.1/2/4.*`) subfolders."""
+        folder = Path(folder)
+        subs = {"llm": self.llm, "vision_tower": self.vision.vision_tower, "mm_projector": self.mm_projector}
+        for name, module in subs.items():
+            write_safetensors({k: v.detach() for k, v in module.state_dict().items()}, folder / name, max_shard_bytes)
+        self.llm.config.save_pretrained(folder / "llm")
+        self.vision.config.save_pretrained(folder / "vision_tower")
+        projector = {"architectures": ["MultimodalProjector"], "mm_projector_type": "mlp_downsample"}
+        (folder / "mm_projector" / "config.json").write_text(json.dumps({**projector, "model_type": "v2l_projector"}))
+        self.tokenizer.save_pretrained(folder / "llm")
+        config = {
+            "architectures": ["LlavaLlamaModel"],
+            "model_type": "llava_llama",
+            "llm_cfg": {"architectures": ["LlamaForCausalLM"], "model_type": "llama"},
+            "vision_tower_cfg": {"architectures": ["SiglipVisionModel"], "model_type": "siglip_vision_model"},
+            "mm_projector_cfg": projector,
+            "hidden_size": self.llm.config.hidden_size,
+            "mm_hidden_size": self.vision.config.hidden_size,
+            "image_aspect_ratio": "resize",
+            "num_video_frames": self.num_frames,
+            "mm_vision_select_layer": -2,
+            "mm_vision_select_feature": "cls_patch",
+            "mm_use_im_start_end": False,
+            "mm_use_im_patch_token": False,
+            "model_dtype": "torch.float32",
+        }
+        (folder / "config.json").write_text(json.dumps(config, indent=2))
 
     def set_pruner(self, pruner: Pruner) -> None:
         """Use `pruner` from the next call on."""
-        check_llm_pruner(pruner, self.llm.config.num_hidden_layers)
-        self.pruner = pruner
-        if "attention" in pruner.requires and hasattr(self, "frames"):  # cached features must carry it
-            self.frames.require_attention()
+        super().set_pruner(pruner)
+        if "attention" in pruner.requires:
             self.__dict__.pop("_black_tokens", None)
 
-    def reset(self, instruction: str) -> None:
-        """Start an episode (NaVILA never clears its action queue; here each episode starts empty)."""
-        self.instruction = instruction
-        self.queue: list[int] = []
-        self.frames.clear()
-        self.pruner.reset()
-        self.last_call: dict = {}
-
-    def act(self, rgb: np.ndarray) -> int:
-        self.frames.add(rgb)
-        if not self.queue:
-            self.queue = self.call()
-        return self.queue.pop(0)
+    def llm_tokens_per_frame(self, in_llm: bool) -> int:
+        side = -(-(self.vision.config.image_size // self.vision.config.patch_size) // 2)  # 2x2 downsampling
+        return side * side
 
     def _encode(self, pixels: Tensor) -> tuple[Tensor, Tensor | None]:
         feats, att = self.vision.encode(pixels.to(self.device), attention="attention" in self.pruner.requires)
@@ -356,7 +374,7 @@ class NaVILA(nn.Module):
             out.append(int(token))
             logits = self.runner.forward(self.llm.get_input_embeddings()(token).unsqueeze(0), cache, pruner)
         text = self.tokenizer.decode(out, skip_special_tokens=True).strip()
-        self.last_call = {"frames": slots, "output": text, "prompt_tokens": embeds.shape[1], **info}
+        self.last_call = CallRecord(self.step_id, slots[:-1], embeds.shape[1], text, **info)
         return parse_navila(text)
 
     def _black(self, n: int) -> tuple[Tensor, Tensor | None]:

@@ -21,8 +21,10 @@ has no frames, InternRobotics/StreamVLN#80); here history is sampled from that c
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -42,9 +44,11 @@ from .checkpoints import (
     read_safetensors,
     remap,
     seeded,
+    write_safetensors,
 )
+from .base import Backend, CallRecord, register_backend
 from .frames import FrameCache
-from .llm import LayerwiseLM, check_llm_pruner
+from .llm import LayerwiseLM
 from .tokenizer import build_tiny_tokenizer
 from .vision import SiglipTower
 
@@ -168,11 +172,11 @@ class Window:
     pending: Tensor | None = None  # the last generated token, not yet in the cache
 
 
-class StreamVLN(nn.Module):
+@register_backend("streamvln")
+class StreamVLN(Backend):
     """The StreamVLN agent: `reset(instruction)` then `act(rgb) -> action id` every step."""
 
-    # the attributes one episode owns (with `runner.next_position`): what a server swaps per session
-    EPISODE_STATE = ("instruction", "step_id", "queue", "frames", "win", "last_call", "last_logits")
+    EPISODE_STATE = (*Backend.EPISODE_STATE, "win")
 
     def __init__(
         self,
@@ -208,10 +212,12 @@ class StreamVLN(nn.Module):
         self.tokenizer.add_tokens([IMAGE_TOKEN, MEMORY_TOKEN], special_tokens=True)
         self.image_id, self.memory_id = tokenizer.convert_tokens_to_ids([IMAGE_TOKEN, MEMORY_TOKEN])
         self.end_id = tokenizer.convert_tokens_to_ids("<|im_end|>")
+        self.stop_ids = {self.end_id}
         self.stop_bias, self._stop_ids = float(stop_bias), None  # `stop_bias`: added to the STOP-starting logits
         self.spatial_pool, self.num_history, self.window_size = spatial_pool, num_history, window
         self.max_new_tokens, self.kv_cache, self.keep_positions = max_new_tokens, kv_cache, bool(keep_positions)
         self.set_pruner(pruner or build_pruner("none"))
+        self.tower_name = "stprune/siglip"  # `mm_vision_tower` of a saved checkpoint
         self.grid = vision_config.image_size // vision_config.patch_size
         self.frames = FrameCache(self._encode, vision_config.image_size)
         self.reset("")
@@ -243,7 +249,9 @@ class StreamVLN(nn.Module):
         llm_kw = dict(vocab_size=len(tokenizer) + 2, max_position_embeddings=32768, rope_theta=1e6, rms_norm_eps=1e-6)
         llm = Qwen2Config(**{**llm_kw, **spec["llm"], **(llm or {})}, tie_word_embeddings=False)
         with seeded(seed):
-            return cls(vision, llm, tokenizer, pruner=pruner, **kwargs).eval()
+            model = cls(vision, llm, tokenizer, pruner=pruner, **kwargs).eval()
+        model.tower_name = f"stprune/siglip-{preset}"
+        return model
 
     @classmethod
     def from_pretrained(
@@ -289,6 +297,7 @@ class StreamVLN(nn.Module):
         load_strict(model, state, path, ignore_missing=("post_layernorm.weight", "post_layernorm.bias"))
         fill_unused_norms(model, dt)
         materialize_buffers(model)
+        model.tower_name = cfg.get("mm_vision_tower") or model.tower_name
         return model.to(device).eval()
 
     def checkpoint_state(self) -> dict[str, Tensor]:
@@ -296,40 +305,67 @@ class StreamVLN(nn.Module):
         inverse = [(dst, src) for src, dst in CHECKPOINT_PREFIXES]
         return remap({k: v.detach() for k, v in self.state_dict().items()}, inverse)
 
-    @property
-    def device(self) -> torch.device:
-        return self.llm.device
+    def save_pretrained(self, folder: str | Path, max_shard_bytes: int = 2**30, tower: str | None = None) -> None:
+        """Write the weights, config and the offline tokenizer in the released StreamVLN layout; `tower` is
+        `mm_vision_tower` (default: the loaded checkpoint's, or `stprune/siglip-<preset>`). `window` (steps per window, 32 when absent, as
+        released), `keep_positions` (false when absent), `vision_window` (null when absent: global
+        attention) and `stop_bias` (the decoding's STOP logit bias, 0 when absent) are this project's fields."""
+        folder = Path(folder)
+        llm, vision = self.llm.config, self.vision.config
+        config = {
+            "architectures": ["LlavaQwenForCausalLM"],
+            "model_type": "llava_qwen",
+            **{k: getattr(llm, k) for k in QWEN_FIELDS},
+            "hidden_act": "silu",
+            "torch_dtype": "float32",
+            "mm_vision_tower": tower or self.tower_name,
+            "vision_config": {"num_attention_heads": vision.num_attention_heads, "image_size": vision.image_size},
+            "mm_hidden_size": vision.hidden_size,
+            "mm_projector_type": "mlp2x_gelu",
+            "mm_spatial_pool_mode": self.spatial_pool,
+            "mm_spatial_pool_stride": None,
+            "mm_vision_select_layer": -2,
+            "mm_vision_select_feature": "patch",
+            "mm_patch_merge_type": "flat",
+            "mm_tunable_parts": "mm_vision_tower,mm_mlp_adapter,mm_language_model",
+            "image_aspect_ratio": "anyres_max_9",
+            "num_history": self.num_history,
+            "num_future_steps": 4,
+            "window": self.window_size,
+            "keep_positions": self.keep_positions,
+            "vision_window": self.vision.window,
+            "stop_bias": self.stop_bias,
+            "tokenizer_model_max_length": 32768,
+            "tokenizer_padding_side": "right",
+            "use_mm_proj": True,
+        }
+        write_safetensors(self.checkpoint_state(), folder, max_shard_bytes)
+        (folder / "config.json").write_text(json.dumps(config, indent=2))
+        build_tiny_tokenizer().save_pretrained(folder)
 
     def set_pruner(self, pruner: Pruner) -> None:
         """Use `pruner` from the next call on (weights and caches are untouched)."""
         if isinstance(pruner, LLMPruner) and not self.kv_cache:
             raise ValueError(f"in-LLM pruner {pruner.name!r} needs kv_cache: true (it prunes each call's prefill)")
-        check_llm_pruner(pruner, self.llm.config.num_hidden_layers)
-        self.pruner = pruner
-        if "attention" in pruner.requires and hasattr(self, "frames"):  # cached features must carry it
-            self.frames.require_attention()
+        super().set_pruner(pruner)
 
     # -- episode state -------------------------------------------------------------------------
     def reset(self, instruction: str) -> None:
         """Start an episode."""
-        self.instruction = instruction
-        self.step_id = 0
-        self.queue: list[int] = []
-        self.frames.clear()
+        super().reset(instruction)
         self.win = Window()
-        self.pruner.reset()
-        self.last_call: dict = {}
 
     def act(self, rgb: np.ndarray) -> int:
         """Observe one RGB frame `(H, W, 3)` uint8 and return the next action id."""
-        self.frames.add(rgb)
-        if not self.queue:
-            self.queue = self.call()
-        action = self.queue.pop(0)
-        self.step_id += 1
+        action = super().act(rgb)
         if self.step_id % self.window_size == 0:
             self.win = Window()
         return action
+
+    def llm_tokens_per_frame(self, in_llm: bool) -> int:
+        pooled = self.spatial_pool != "none" and not in_llm
+        side = -(-self.grid // 2) if pooled else self.grid
+        return side * side
 
     # -- one model call ------------------------------------------------------------------------
     def _encode(self, pixels: Tensor) -> tuple[Tensor, Tensor | None]:
@@ -439,13 +475,7 @@ class StreamVLN(nn.Module):
             visual, offsets = visual + 1, torch.cat([offsets.new_zeros(1), offsets + 1])
         generated = self.generate(new, visual, 1 + len(history), offsets)
         text = self.tokenizer.decode(generated)
-        self.last_call = {
-            "step": self.step_id,
-            "prompt_tokens": new.shape[1],
-            "output": text,
-            "history": history,
-            **info,
-        }
+        self.last_call = CallRecord(self.step_id, history, new.shape[1], text, **info)
         return parse_actions(text)
 
     def generate(self, new: Tensor, visual: Tensor, num_frames: int, offsets: Tensor | None = None) -> list[int]:
@@ -473,7 +503,7 @@ class StreamVLN(nn.Module):
                 logits[..., self._stop_ids] += self.stop_bias
             token = logits.argmax(dim=-1)  # (1,)
             out.append(int(token))
-            if out[-1] == self.end_id or len(out) == self.max_new_tokens:
+            if out[-1] in self.stop_ids or len(out) == self.max_new_tokens:
                 break
             step = self.llm.get_input_embeddings()(token).unsqueeze(0)
             if self.kv_cache:

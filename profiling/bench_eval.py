@@ -12,17 +12,12 @@ process on one model (`set_pruner`).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from collections import defaultdict
-from pathlib import Path
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
-from models import BACKENDS  # noqa: E402
-from pruners import build_pruner  # noqa: E402
+from eval.envs.miniworld import MiniWorldVLN, load_miniworld
+from models import backend_class, list_backends
+from pruners import build_pruner
 
 PARTS = ("render", "vision", "pruner", "llm", "other")
 
@@ -59,7 +54,7 @@ def run(
     env = MiniWorldVLN(image_size=size, max_steps=max_steps)
     eps = load_miniworld("val_unseen", episodes, style)
     built = {p: build_pruner(p, ratio=ratio) for p in pruners}
-    model = BACKENDS[model_name].from_preset(preset, pruner=built[pruners[0]])
+    model = backend_class(model_name).from_preset(preset, pruner=built[pruners[0]])
     clock = Clock(pruners)
     model.frames.encode = clock.wrap(model.frames.encode, "vision")
     model.generate = clock.wrap(model.generate, "llm")
@@ -101,7 +96,7 @@ def table(stats: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", default="streamvln", choices=sorted(BACKENDS))
+    ap.add_argument("--model", default="streamvln", choices=list_backends())
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--pruners", nargs="+", default=["none", "ours"])
     ap.add_argument("--ratio", type=float, default=0.9)

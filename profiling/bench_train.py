@@ -18,22 +18,17 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from eval.distributed import spawn_pool
+from eval.envs.miniworld import MiniWorldVLN, load_miniworld
+from eval.paths import ROOT
+from zoo.trainer import backward_batch, helper_start, optimiser, pruned_view, recipe_model, rollout
 
-from eval.distributed import spawn_pool  # noqa: E402
-from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
-from tools.train_zoo import _helper_start, backward_batch, optimiser, pruned_view, recipe_model, rollout  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
 ONE_PASS = "one pass (split inf)"
 SETTINGS = {  # name: (lm_split, lm_last_layer, update_procs, memory_grad, memory frames a call)
     "grouped (split 2)": (2.0, "all", 1, True, 2),
@@ -66,7 +61,7 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
     helpers = max(s[2] for s in SETTINGS.values()) - 1
     with contextlib.ExitStack() as stack:
         pools = {
-            h: stack.enter_context(spawn_pool(helpers, _helper_start, (recipe_copy(model, h),))) for h in histories
+            h: stack.enter_context(spawn_pool(helpers, helper_start, (recipe_copy(model, h),))) for h in histories
         }
         for step in range(updates + 1):
             batch = [items[i] for i in rng.permutation(len(items))[: int(cfg.batch_size)]]

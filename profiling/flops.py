@@ -16,7 +16,7 @@ import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from models import BACKENDS
+from models import backend_class
 from pruners import FramePruner, LLMPruner, Pruner, TokenBatch, build_pruner
 
 
@@ -77,8 +77,7 @@ def step_flops(
     vision-side pruner's selection on random features of the backend's shapes: current frame +
     the model's memory frames; in-LLM selections are not counted), `total`. `model`: count on this
     instance's shapes (a loaded checkpoint) instead of the preset's, built on the meta device."""
-    if backend not in BACKENDS:
-        raise KeyError(f"unknown backend {backend!r}; valid names: {', '.join(sorted(BACKENDS))}")
+    cls = backend_class(backend)
     for name, v in (("visual_tokens", visual_tokens), ("text_tokens", text_tokens), ("num_frames", num_frames)):
         if not isinstance(v, int) or v < (1 if name == "num_frames" else 0):
             raise ValueError(f"{name} must be an int >= {1 if name == 'num_frames' else 0}, got {v!r}")
@@ -86,7 +85,7 @@ def step_flops(
     if model is None:
         device = torch.device("meta")
         with device:
-            model = BACKENDS[backend].from_preset(preset)
+            model = cls.from_preset(preset)
     else:
         device = next(model.parameters()).device
     vcfg = model.vision.config

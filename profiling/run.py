@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import csv
 import platform
-import sys
 import time
 from pathlib import Path
 
@@ -28,19 +27,16 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from eval.envs.miniworld import MiniWorldVLN, load_miniworld  # noqa: E402
-from eval.run import checkpoint_path, model_settings  # noqa: E402
-from models import BACKENDS  # noqa: E402
-from models.checkpoints import dtype_of  # noqa: E402
-from models.streamvln import history_indices  # noqa: E402
-from profiling.flops import memory_frames, step_flops  # noqa: E402
-from profiling.timers import measure  # noqa: E402
-from pruners import LLMPruner, TokenBatch, build_pruner  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
+from eval.envs.miniworld import MiniWorldVLN, load_miniworld
+from eval.loop import model_settings
+from eval.paths import ROOT, project_path
+from models import backend_class
+from models import CallRecord
+from models.checkpoints import dtype_of
+from models.streamvln import history_indices
+from profiling.flops import memory_frames, step_flops
+from profiling.timers import measure
+from pruners import LLMPruner, TokenBatch, build_pruner
 
 
 def record_frames(steps: int, image_size: int, source: str = "miniworld") -> tuple[str, list]:
@@ -123,19 +119,16 @@ def efficiency(cfg: DictConfig) -> list[dict]:
     checkpoint = spec.pop("checkpoint", None)
     spec.pop("max_new_tokens", None)
     if checkpoint:  # trained weights (e.g. the zoo agent), on their own architecture
-        path = checkpoint_path(checkpoint)
-        model = BACKENDS[name].from_pretrained(
+        path = project_path(checkpoint)
+        model = backend_class(name).from_pretrained(
             str(path), dtype=dtype, device=str(device), max_new_tokens=cfg.decode_tokens, **spec
         )
     else:
         with device:  # random init directly on the device (the full preset has billions of weights)
-            model = BACKENDS[name].from_preset(preset, seed=cfg.seed, max_new_tokens=cfg.decode_tokens, **spec)
+            model = backend_class(name).from_preset(preset, seed=cfg.seed, max_new_tokens=cfg.decode_tokens, **spec)
     model = model.to(dtype=dtype)
     phases = PhaseClock(model, device)
-    if hasattr(model, "stop_ids"):  # decode exactly `decode_tokens` for every method
-        model.stop_ids = set()
-    else:
-        model.end_id = -1
+    model.stop_ids = set()  # decode exactly `decode_tokens` for every method
     instruction, frames = record_frames(cfg.steps, 224, cfg.frames)
     extra = OmegaConf.to_container(cfg.pruner_args, resolve=True)
     pruners = {}
@@ -155,14 +148,14 @@ def efficiency(cfg: DictConfig) -> list[dict]:
                 times[p]["step"].append(ms["median_ms"])
                 for phase, value in phases.ms.items():
                     times[p][phase].append(value)
-            info[p] = dict(model.last_call)
+            info[p] = model.last_call
     overhead = pruner_overhead(pruners, history[2], cfg.repeats, device)
     counted = model if checkpoint else None  # a preset's shapes are counted on the meta device
     rows = []
     for p, pruner in pruners.items():
         t = sorted(times[p]["step"])
         median = t[len(t) // 2]
-        prompt = info[p]["prompt_tokens"]
+        prompt = info[p].prompt_tokens
         vis, frames_in = _visual_tokens(model, info[p], pruner)
         flops = step_flops(name, preset, vis, prompt - vis, pruner, num_frames=frames_in, model=counted)["total"] / 1e12
         rows.append(
@@ -197,18 +190,12 @@ def pruner_overhead(pruners: dict, batch: TokenBatch, repeats: int, device: torc
     }
 
 
-def _visual_tokens(model, call: dict, pruner) -> tuple[int, int]:
+def _visual_tokens(model, call: CallRecord, pruner) -> tuple[int, int]:
     """Visual tokens entering the LLM in the measured call (the kept ones; every frame's full grid
     for an in-LLM pruner; the pooled grid without pruning) and the number of frames they cover."""
-    frames = len(call["frames"]) if "frames" in call else 1 + len(call.get("history") or [])
-    if call.get("kept_current") is not None:
-        return len(call["kept_current"]) + len(call.get("kept_history") or []), frames
-    if not hasattr(model, "grid"):  # NaVILA: 2x2-downsampled grid of every frame slot
-        side = -(-(model.vision.config.image_size // model.vision.config.patch_size) // 2)
-        return frames * side * side, frames
-    pooled = getattr(model, "spatial_pool", "none") != "none" and not isinstance(pruner, LLMPruner)
-    side = -(-model.grid // 2) if pooled else model.grid
-    return frames * side * side, frames
+    if call.kept_current is not None:
+        return len(call.kept_current) + len(call.kept_history or []), call.num_frames
+    return call.num_frames * model.llm_tokens_per_frame(isinstance(pruner, LLMPruner)), call.num_frames
 
 
 def write_tables(rows: list[dict], out: Path, header: str) -> str:

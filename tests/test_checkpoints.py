@@ -1,25 +1,21 @@
 """Checkpoint round trip in the released StreamVLN layout, and clear errors for broken folders."""
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-from make_tiny_checkpoint import save_streamvln, write_streamvln  # noqa: E402
-
-from models.checkpoints import seeded  # noqa: E402
-from models.streamvln import StreamVLN  # noqa: E402
+from models.checkpoints import seeded
+from models.streamvln import StreamVLN
 
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
     folder = tmp_path_factory.mktemp("streamvln_tiny")
-    model = write_streamvln(folder, seed=5, max_shard_bytes=200_000)
+    model = StreamVLN.from_preset("tiny", seed=5)
+    model.save_pretrained(folder, max_shard_bytes=200_000)
     return folder, model
 
 
@@ -63,7 +59,7 @@ def test_keep_positions_is_saved_and_absent_means_false(ckpt, tmp_path):
     assert cfg["keep_positions"] is False
     model = StreamVLN.from_preset("zoo_miniworld", seed=0)
     assert model.keep_positions is True
-    save_streamvln(model, tmp_path, tower="stprune/siglip-zoo_miniworld")
+    model.save_pretrained(tmp_path, tower="stprune/siglip-zoo_miniworld")
     assert StreamVLN.from_pretrained(str(tmp_path), dtype="float32").keep_positions is True
     zoo = json.loads((tmp_path / "config.json").read_text())
     del zoo["keep_positions"]  # a checkpoint written before the field
@@ -99,7 +95,7 @@ def test_missing_files_say_what_was_expected(tmp_path):
 def test_vision_window_is_saved_and_absent_means_global_attention(ckpt, tmp_path):
     assert StreamVLN.from_pretrained(str(ckpt[0]), dtype="float32").vision.window is None
     model = StreamVLN.from_preset("zoo_miniworld", seed=0, vision={"num_hidden_layers": 1}, vision_window=1)
-    save_streamvln(model, tmp_path, tower="stprune/siglip-zoo_miniworld")
+    model.save_pretrained(tmp_path, tower="stprune/siglip-zoo_miniworld")
     loaded = StreamVLN.from_pretrained(str(tmp_path), dtype="float32")
     assert loaded.vision.window == 1 and len(loaded.vision.vision_tower.vision_model.encoder.layers) == 1
     pixels = torch.rand(2, 3, 112, 112) * 2 - 1
@@ -109,7 +105,7 @@ def test_vision_window_is_saved_and_absent_means_global_attention(ckpt, tmp_path
 
 def test_stop_bias_is_saved_absent_means_zero_and_the_caller_overrides_it(tmp_path):
     model = StreamVLN.from_preset("tiny", seed=0, stop_bias=-0.5)
-    save_streamvln(model, tmp_path, tower="stprune/siglip-tiny")
+    model.save_pretrained(tmp_path, tower="stprune/siglip-tiny")
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["stop_bias"] == -0.5
     assert StreamVLN.from_pretrained(str(tmp_path), dtype="float32").stop_bias == -0.5
@@ -156,7 +152,7 @@ def test_a_preset_lm_shape_from_llm_is_saved_and_loaded(tmp_path):
     cfg = model.llm.config
     assert (cfg.hidden_size, cfg.num_hidden_layers, cfg.intermediate_size, cfg.num_attention_heads) == (192, 4, 256, 4)
     assert model.mm_projector[2].out_features == 192
-    save_streamvln(model, tmp_path, tower="stprune/siglip-zoo_miniworld")
+    model.save_pretrained(tmp_path, tower="stprune/siglip-zoo_miniworld")
     loaded = StreamVLN.from_pretrained(str(tmp_path), dtype="float32")
     assert (loaded.llm.config.hidden_size, len(loaded.llm.model.layers)) == (192, 4)
     state, back = model.state_dict(), loaded.state_dict()

@@ -3,17 +3,14 @@
 import csv
 import json
 import os
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
+from scripts import run_script
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-
-import collect  # noqa: E402
-
-from eval.metrics import aggregate  # noqa: E402
+from eval.analysis import tables as collect
+from eval.metrics import aggregate
 
 
 def record(i, success, spl, os_, ne, ndtw):
@@ -246,7 +243,7 @@ def test_two_datasets_give_two_tables(tmp_path):
 
 
 def test_cli_default_out_and_errors(sweep, tmp_path, capsys):
-    collect.main([str(sweep)])
+    run_script("collect", [str(sweep)])
     assert (sweep / "table1.md").exists() and (sweep / "table1.tex").exists() and (sweep / "table1.csv").exists()
     assert "| Ours |" in capsys.readouterr().out
     with pytest.raises(FileNotFoundError, match="no such run folder or multirun folder: .*nowhere"):
@@ -271,13 +268,13 @@ def test_paired_differences_on_shared_episodes(sweep, tmp_path, capsys):
     }
     sr = {(r["method"], r["ratio"]): r["difference"] for r in rows if r["metric"] == "SR"}
     assert sr[("ours", 0.9)] == pytest.approx(-50.0) and sr[("divprune", 0.9)] == pytest.approx(-100.0)
-    collect.main([str(sweep), "--out", str(tmp_path / "out"), "--paired", "random"])
+    run_script("collect", [str(sweep), "--out", str(tmp_path / "out"), "--paired", "random"])
     md = (tmp_path / "out" / "paired_random.md").read_text()
     assert "| Ours | +50.00 ± 50.00 |" in md and "(2)" in md
     with open(tmp_path / "out" / "paired_random.csv") as f:
         assert len(list(csv.DictReader(f))) == len(collect.METRICS)
     with pytest.raises(SystemExit):
-        collect.main([str(sweep), "--paired", "nope"])
+        run_script("collect", [str(sweep), "--paired", "nope"])
     assert "--paired ['nope']: no usable runs of it; methods with runs: none, divprune, vispruner, ours" in (
         capsys.readouterr().err
     )

@@ -3,8 +3,10 @@ import json
 
 import pytest
 from rendering import skip_unless_miniworld_renders
+from scripts import script
 
-from tools.embedded_benchmark import evaluations, main, parse, summaries
+BENCHMARK = script("embedded_benchmark")
+evaluations, main, parse, summaries = (BENCHMARK[k] for k in ("evaluations", "main", "parse", "summaries"))
 
 
 def test_the_runs_are_unpruned_then_every_pruner_at_every_ratio_into_named_folders(tmp_path):

@@ -1,4 +1,4 @@
-"""tools/failures.py: episode outcomes from hand-placed objects and from replayed MiniWorld runs."""
+"""eval.analysis.failures (tools/failures.py): episode outcomes from hand-placed objects and from replayed MiniWorld runs."""
 
 import json
 
@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import yaml
 from rendering import skip_unless_miniworld_renders
+from scripts import run_script
 
+from eval.analysis.failures import OUTCOMES, outcome, surface_distance
 from eval.envs.miniworld import Landmark
-from tools.failures import OUTCOMES, main, outcome, surface_distance
 
 GOAL = Landmark("ball", "red", 0.0, 0.0, 0, 0.0)  # radius 0.43
 OTHER = Landmark("box", "blue", 4.0, 0.0, 0, 0.0)  # radius 0.57
@@ -48,7 +49,7 @@ def test_other_object_needs_another_object_nearer_than_the_goal():
 @pytest.mark.parametrize("actions", [[1, 2, 1, 1, 3, 1, 0, 1, 1], [1, 1, 2] * 10, [], [0, 1]])
 def test_replay_moves_as_step_does_up_to_stop_and_the_step_limit(actions):
     from eval.envs.kinematic import KinematicEnv
-    from eval.run import load_dataset
+    from eval.datasets import load_dataset
     from tests.test_run import config
 
     episode = load_dataset(config().dataset)[0]
@@ -74,7 +75,7 @@ class Scripted:
 
     def reset(self, instruction):
         self.queue = list(self.actions)
-        self.last_call = {}
+        self.last_call = None
 
     def act(self, obs):
         return self.queue.pop(0) if self.queue else 0
@@ -82,7 +83,7 @@ class Scripted:
 
 def test_replayed_and_recorded_final_positions_give_the_same_outcomes(tmp_path, capsys):
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
-    from eval.run import run_episode
+    from eval.loop import run_episode
 
     skip_unless_miniworld_renders()
     env = MiniWorldVLN(image_size=32, success_distance=1.0, max_steps=40)
@@ -101,7 +102,7 @@ def test_replayed_and_recorded_final_positions_give_the_same_outcomes(tmp_path, 
         (folder / "config.yaml").write_text(yaml.safe_dump({**cfg, "ratio": float(name[-3:])}))
         lines = [json.dumps({k: v for k, v in r.items() if keep or k != "final_position"}) for r in records]
         (folder / "episodes.jsonl").write_text("\n".join(lines) + "\n" + ('{"episode_id": "x' if keep else ""))
-    main([str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--workers", "2"])  # one folder each
+    run_script("failures", [str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--workers", "2"])  # one folder each
     captured = capsys.readouterr()
     assert captured.err.count("skipping a truncated last line") == 1  # ours_r0.9's, read once
     out = captured.out.splitlines()  # (MiniWorld may print first)

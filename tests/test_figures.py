@@ -1,20 +1,16 @@
 """tools/figures.py and tools/visualize_tokens.py: figure sizes from tiny inputs, the kept-mask helper's values."""
 
 import csv
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from PIL import Image
+from scripts import run_script
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-
-import figures  # noqa: E402
-import visualize_tokens as vt  # noqa: E402
-
-from pruners import Selection  # noqa: E402
+from eval.analysis import figures
+from eval.analysis import tokens as vt
+from pruners import Selection
 
 EFFICIENCY = [
     "method,fps,tflops,latency_ms,p90_ms,pruner_ms,prompt_tokens,latency_vs_none,tflops_vs_none",
@@ -58,7 +54,7 @@ def test_figure_a_and_b_sizes(tmp_path):
     assert eff["ours"] == {"fps": 5.0, "latency_ms": 200.0}
     b = figures.figure_b(rows, eff, tmp_path / "out", ratio=0.9, dpi=40)
     assert png_size(b[0]) == (200, 144) and b[1].name == "fig1b_fps_vs_spl.pdf"
-    figures.main([str(table), "--efficiency", str(tmp_path / "efficiency.csv"), "--dpi", "30"])
+    run_script("figures", [str(table), "--efficiency", str(tmp_path / "efficiency.csv"), "--dpi", "30"])
     assert png_size(tmp_path / "fig1a_spl_vs_ratio.png") == (198, 108)
     assert png_size(tmp_path / "fig1b_fps_vs_spl.png") == (150, 108)
 
@@ -161,7 +157,7 @@ def test_token_figure_from_synthetic_frames(model, tmp_path):
     for name in ("ours", "random"):
         assert masks[name].shape == (4, 729)
         assert masks[name][-1].sum() == 72 and masks[name][:-1].sum() == 3 * 72  # pooled history budget
-    assert model.last_call == {}  # the selection ran without an LLM call
+    assert model.last_call is None  # the selection ran without an LLM call
     out = vt.draw(model, history, masks, tmp_path / "tokens.png", title="Walk to the red box.", dpi=20)
     assert png_size(out) == (4 * 40, 3 * 40 + 10)
     with pytest.raises(ValueError, match="'sparsevlm' prunes inside the LLM.*vision-side pruners: divprune"):

@@ -123,5 +123,5 @@ def test_visual_counts_match_what_the_layer_runner_prefills(name, kwargs):
     m.act(torch.randint(0, 255, (64, 64, 3), dtype=torch.uint8).numpy())
     depth = len(m.llm.model.layers)
     visual = 729  # the first call: the current frame only, unpooled for an in-LLM pruner
-    expect = prefill_lengths(pruner, depth, visual, m.last_call["prompt_tokens"] - visual, 1)
+    expect = prefill_lengths(pruner, depth, visual, m.last_call.prompt_tokens - visual, 1)
     assert seen[:depth] == expect and expect[-1] < expect[0]

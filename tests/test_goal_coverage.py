@@ -1,15 +1,16 @@
-"""tools/goal_coverage.py: the share of the goal object's patches a pruner keeps."""
+"""eval.analysis.coverage (tools/goal_coverage.py): the share of the goal object's patches a pruner keeps."""
 
 from pathlib import Path
 
 import numpy as np
 import pytest
 from rendering import skip_unless_miniworld_renders
+from scripts import run_script
 
+from eval.analysis.coverage import coverage, goal_frames, kept_current, share_kept
 from models.streamvln import StreamVLN
 from pruners import build_pruner
-from tools.goal_coverage import coverage, goal_frames, kept_current, main, share_kept
-from tools.zoo_sanity import OraclePruner, patch_change
+from zoo.oracle import OraclePruner, patch_change
 
 ZOO = Path(__file__).resolve().parents[1] / "zoo" / "streamvln_zoo_miniworld"
 
@@ -67,13 +68,13 @@ def test_pruners_inside_the_lm_are_refused_with_their_name(scene):
 
 def test_a_missing_run_folder_names_the_expected_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="episodes.jsonl not found: --paths takes a run folder"):
-        main([str(ZOO), "--episodes", "1", "--paths", str(tmp_path)])
+        run_script("goal_coverage", [str(ZOO), "--episodes", "1", "--paths", str(tmp_path)])
 
 
 def test_the_command_leaves_out_pruners_inside_the_lm_and_writes_the_table(tmp_path, capsys):
     skip_unless_miniworld_renders()
     out = tmp_path / "goal_coverage.md"
-    main([str(ZOO), "--episodes", "5", "--pruners", "fastv", "random", "--ratios", "0.0", "--out", str(out)])
+    run_script("goal_coverage", [str(ZOO), "--episodes", "5", "--pruners", "fastv", "random", "--ratios", "0.0", "--out", str(out)])
     assert "left out (they select inside the LM): fastv" in capsys.readouterr().err
     rows = out.read_text().splitlines()[2:]
     assert rows == ["| random | 0 | start | 100.0 | 100.0 | 1 | 4.0 |"]  # episode 4's start frame: 4 goal patches

@@ -1,19 +1,20 @@
 """NaVILA-like backend (tiny preset): sampling, projector layout, prompt, parser, pruning, checkpoints."""
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-from make_tiny_checkpoint import write_navila  # noqa: E402
+from models import build_backend
+from models.navila import NaVILA, downsample_2x2, parse_navila, sample_frames
+from pruners import TokenBatch, build_pruner
 
-from models import build_backend  # noqa: E402
-from models.navila import NaVILA, downsample_2x2, parse_navila, sample_frames  # noqa: E402
-from pruners import TokenBatch, build_pruner  # noqa: E402
+
+def write_navila(folder, seed=0, max_shard_bytes=2**30):
+    model = NaVILA.from_preset("tiny", seed=seed)
+    model.save_pretrained(folder, max_shard_bytes=max_shard_bytes)
+    return model
 
 
 def frames(n, seed=0):
@@ -90,10 +91,10 @@ def test_pruned_call_equals_model_on_gathered_tokens():
     m = build_backend("navila", seed=2, max_new_tokens=2, pruner=build_pruner("ours", ratio=0.9))
     run(m, 9)
     call = m.last_call
-    slots = call["frames"]
+    slots = [*call.history, len(m.frames) - 1]
     feats = m.frames.tokens([i for i in slots]).features  # no black frames after 8 steps
     sel = build_pruner("ours", ratio=0.9).select(TokenBatch(feats[-1:], history=feats[None, :-1]))
-    assert call["kept_current"] == sel.current[0].tolist() and len(sel.current[0]) == 19
+    assert call.kept_current == sel.current[0].tolist() and len(sel.current[0]) == 19
     hist = feats[:-1].flatten(0, 1)[sel.history[0]]
     frame_of = sel.history[0] // 196
     per = [hist[frame_of == f] for f in range(7)] + [feats[-1][sel.current[0]]]
@@ -128,4 +129,4 @@ def test_switching_to_an_attention_pruner_mid_episode():
     m.set_pruner(build_pruner("vispruner", ratio=0.9))
     m.queue = []
     m.act(frames(1, seed=1)[0])
-    assert len(m.last_call["kept_current"]) == 19
+    assert len(m.last_call.kept_current) == 19

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
-from eval.run import evaluate, load_dataset
+from eval.datasets import load_dataset
+from eval.loop import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,7 +58,7 @@ def test_the_env_takes_its_protocol_from_the_dataset_and_its_frame_size_from_the
     assert (goal.env.success_distance, goal.env.max_steps) == (1.0, 120)
     assert (config().env.success_distance, config().env.max_steps) == (3.0, 500)  # r2r_sample: VLN-CE's
     assert config("dataset=miniworld_goal", "env.success_distance=2.5").env.success_distance == 2.5
-    import eval.run
+    import eval.loop
 
     built = {}
 
@@ -65,7 +66,7 @@ def test_the_env_takes_its_protocol_from_the_dataset_and_its_frame_size_from_the
         built.update(kwargs)
         raise RuntimeError("stop here")
 
-    monkeypatch.setattr(eval.run, "build_env", capture)
+    monkeypatch.setattr(eval.loop, "build_env", capture)
     with pytest.raises(RuntimeError, match="stop here"):
         evaluate(config("model.preset=tiny"), tmp_path)
     assert built["image_size"] == 384  # the tiny preset's SigLIP input
@@ -143,7 +144,7 @@ def test_wandb_logger_runs_offline_and_finishes(tmp_path, monkeypatch):
 
 
 def test_geodesic_distance_is_used_where_the_env_has_one():
-    from eval.run import run_episode
+    from eval.loop import run_episode
 
     class Env:
         success_distance, stop_called, done = 3.0, True, True
@@ -210,11 +211,10 @@ def test_slurm_launcher_config_composes():
 
 
 def test_null_backend_settings_take_the_checkpoints_or_presets_own(tmp_path):
-    from eval.run import build_agent
+    from eval.loop import build_agent
     from models.streamvln import StreamVLN
-    from tools.make_tiny_checkpoint import save_streamvln
 
-    save_streamvln(StreamVLN.from_preset("zoo_miniworld"), tmp_path, tower="stprune/siglip-zoo_miniworld")
+    StreamVLN.from_preset("zoo_miniworld").save_pretrained(tmp_path, tower="stprune/siglip-zoo_miniworld")
     from_ckpt = build_agent(config(f"model.checkpoint={tmp_path}", "pruner=none"))
     zoo, tiny = (build_agent(config(f"model.preset={p}", "pruner=none")) for p in ("zoo_miniworld", "tiny"))
     assert (from_ckpt.spatial_pool, zoo.spatial_pool, tiny.spatial_pool) == ("none", "none", "bilinear")
@@ -223,7 +223,8 @@ def test_null_backend_settings_take_the_checkpoints_or_presets_own(tmp_path):
 
 
 def test_the_source_commit_comes_from_git_or_from_an_archive_export(tmp_path):
-    from eval.run import ROOT, source_commit
+    from eval.loop import source_commit
+    from eval.paths import ROOT
 
     assert re.fullmatch(r"[0-9a-f]{40}(-dirty)?", source_commit(ROOT))
     assert source_commit(tmp_path) == "unknown"  # neither a repository nor an export

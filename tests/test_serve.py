@@ -1,12 +1,11 @@
-"""tools/serve.py on loopback with a real HTTP client: parity with eval/run.py, isolated sessions,
+"""The robot server (eval.serving.app, tools/serve.py) on loopback with a real HTTP client: parity with eval/run.py, isolated sessions,
 one-line 4xx refusals, idle sessions freed, and the reference robot client."""
 
 import base64
 import io
-import sys
 import threading
 import time
-from pathlib import Path
+from types import SimpleNamespace
 
 import httpx
 import numpy as np
@@ -14,16 +13,14 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from PIL import Image
-
-from eval.run import build_agent, run_episode
-from eval.streaming import FrameError, StreamingAgent
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-
-import robot_client  # noqa: E402
-import serve  # noqa: E402
 from rendering import skip_unless_miniworld_renders
+from scripts import script
+
+from eval.loop import build_agent, run_episode
+from eval.paths import ROOT
+from eval.serving import app as serve
+from eval.serving import client as robot_client
+from eval.serving.agent import FrameError, StreamingAgent
 
 # seed 7: a tiny random StreamVLN that moves (most seeds STOP at once), ours at 0.9 keeps 72 of 729
 OVERRIDES = ["seed=7", "model.checkpoint=null", "pruner=ours", "ratio=0.9", "serve.mode=chunk", "serve.max_steps=100"]
@@ -359,7 +356,7 @@ def test_inline_steps_equal_worker_thread_steps(server):
 
 @pytest.mark.parametrize("client", ["stdlib", "httpx"])
 def test_bench_serve_runs_both_clients_and_checks_actions(client, capsys):
-    from tools import bench_serve
+    bench_serve = SimpleNamespace(**script("bench_serve"))
 
     argv = ["--pruners", "none", "--requests", "3", "--repeats", "1", "--warmup", "1", "--frames", "synthetic"]
     threads = torch.get_num_threads()

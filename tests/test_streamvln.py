@@ -126,11 +126,11 @@ def test_pruned_call_equals_model_on_gathered_tokens():
     m = tiny(seed=2, pruner=build_pruner("ours", ratio=0.9))
     run(m, 9)  # random weights say STOP every step: the call at step 8 opens a window with history
     call = m.last_call
-    assert call["step"] == 8 and call["history"] == list(range(8))
+    assert call.step == 8 and call.history == list(range(8))
     cur, hist = m.frames.tokens([8]), m.frames.tokens(list(range(8)))
     sel = build_pruner("ours", ratio=0.9).select(TokenBatch(cur.features, history=hist.features[None]))
-    assert call["kept_current"] == sel.current[0].tolist() and len(sel.current[0]) == 72
-    assert call["kept_history"] == sel.history[0].tolist() and len(sel.history[0]) == 8 * 72
+    assert call.kept_current == sel.current[0].tolist() and len(sel.current[0]) == 72
+    assert call.kept_history == sel.history[0].tolist() and len(sel.history[0]) == 8 * 72
     img = m.mm_projector(cur.features[0, sel.current[0]])
     mem = m.mm_projector(hist.features.flatten(0, 1)[sel.history[0]])
     emb, visual, offsets = m.embed_prompt(m.prompt_text(True, True), img, mem)
@@ -153,8 +153,8 @@ def test_keep_positions_call_equals_unpruned_prompt_with_rows_removed():
     drop = torch.ones(full.shape[1], dtype=torch.bool)
     drop[visual] = False
     mem_start, img_start = int(visual[0]), int(visual[8 * 729])
-    drop[mem_start + torch.tensor(call["kept_history"])] = True
-    drop[img_start + torch.tensor(call["kept_current"])] = True
+    drop[mem_start + torch.tensor(call.kept_history)] = True
+    drop[img_start + torch.tensor(call.kept_current)] = True
     rows = drop.nonzero().flatten()
     with torch.no_grad():
         want = m.llm(inputs_embeds=full[:, rows], position_ids=rows[None]).logits[:, -1]
@@ -200,7 +200,7 @@ def test_post_projector_pruning_selects_on_projected_tokens():
     cur = m.frames.tokens([0])
     with torch.no_grad():
         want = build_pruner("divprune", ratio=0.9).select(TokenBatch(m.mm_projector(cur.features))).current[0]
-    assert m.last_call["kept_current"] == want.tolist()
+    assert m.last_call.kept_current == want.tolist()
     with pytest.raises(ValueError, match="prune_at"):
         tiny(prune_at="inside")
 
@@ -210,7 +210,7 @@ def test_switching_to_an_attention_pruner_reencodes_cached_frames():
     run(m, 2)  # frames cached without the attention signal
     m.set_pruner(build_pruner("vispruner", ratio=0.9))
     m.act(frames(1, seed=1)[0])
-    assert len(m.last_call["kept_current"]) == 72
+    assert len(m.last_call.kept_current) == 72
     assert all(att is not None for _, att in m.frames.encoded.values())
 
 
@@ -231,8 +231,8 @@ def test_zoo_preset_calls_every_4_steps_with_4_memory_frames_of_64_tokens():
     calls = []
     for t, f in enumerate(frames(9, seed=3)):
         m.act(f)
-        if m.last_call.get("step") == t:
-            calls.append((t, m.last_call["history"], len(m.last_call["kept_current"])))
+        if m.last_call is not None and m.last_call.step == t:
+            calls.append((t, m.last_call.history, len(m.last_call.kept_current)))
     assert (8, [0, 2, 4, 6], 6) in calls  # a window start: 4 memory frames, 6 of 64 tokens kept at ratio 0.9
 
 
@@ -304,13 +304,13 @@ def test_stop_bias_is_added_to_the_stop_logits_while_decoding(bias):
     assert torch.equal(m.last_logits, base.last_logits)
     shifted = base.last_logits.double().clone()
     shifted[..., stop_token_ids(m.tokenizer)] += bias
-    assert m.last_call["output"].startswith(m.tokenizer.decode([int(shifted.argmax(-1))]))
+    assert m.last_call.output.startswith(m.tokenizer.decode([int(shifted.argmax(-1))]))
     if bias == 1e4:
-        assert action == 0 and m.last_call["output"].lstrip(" ").startswith("S")
+        assert action == 0 and m.last_call.output.lstrip(" ").startswith("S")
     if bias == -1e4:
-        assert "S" not in m.last_call["output"]  # every vocabulary token with an S begins a STOP
+        assert "S" not in m.last_call.output  # every vocabulary token with an S begins a STOP
     if bias == 0.0:
-        assert m.last_call["output"] == base.last_call["output"]
+        assert m.last_call.output == base.last_call.output
 
 
 def test_a_preset_takes_its_input_size_from_vision():
@@ -320,7 +320,7 @@ def test_a_preset_takes_its_input_size_from_vision():
     assert (m.grid, m.num_history, m.vision.config.image_size, m.frames.image_size) == (12, 2, 168, 168)
     m.reset("go to the red box and stop.")
     m.act(frames(1)[0])
-    assert m.last_call["prompt_tokens"] > 144  # the current frame's 12 x 12 patches
+    assert m.last_call.prompt_tokens > 144  # the current frame's 12 x 12 patches
     for bad in (13, 0, "168"):
         with pytest.raises(ValueError, match=f"image_size must be an int >= the patch size 14, got {bad!r}"):
             StreamVLN.from_preset("zoo_miniworld", vision={"image_size": bad})

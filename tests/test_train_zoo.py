@@ -8,11 +8,12 @@ import torch
 from omegaconf import OmegaConf
 from rendering import skip_unless_miniworld_renders
 
+from eval.paths import ROOT
 from models.streamvln import StreamVLN, parse_actions
 from pruners import build_pruner
-from tools import train_zoo
-from tools.train_zoo import Rollout, Teacher, batch_loss, fit, groups, pruned_view, target_ids, target_logits
-from tools.zoo_sanity import goal_first
+from zoo import trainer as train_zoo
+from zoo.oracle import goal_first
+from zoo.trainer import Rollout, Teacher, batch_loss, fit, groups, pruned_view, target_ids, target_logits
 
 
 def test_target_tokens_parse_back_to_the_chunk():
@@ -42,7 +43,7 @@ def test_fitting_two_calls_makes_the_agent_execute_them():
 
 def test_an_averaged_model_takes_in_the_weights_after_every_update():
     """`ema` decay d: the first update copies the weights w1, the second gives d * w1 + (1 - d) * w2."""
-    from tools.train_zoo import averaged, optimiser
+    from zoo.trainer import averaged, optimiser
 
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (5, 112, 112, 3), dtype=np.uint8)
@@ -94,12 +95,12 @@ def test_teacher_chunk_is_what_the_teacher_then_does_and_restores_the_agent(appr
 def test_teacher_searches_left_until_the_goal_is_seen_then_stops_inside_its_radius():
     import math
 
-    from eval.envs.miniworld import _goal_point
+    from eval.envs.miniworld import goal_point
 
     env, episode = _goal_env()
     teacher = Teacher(env, search=True, stop=0.5)
     lm = teacher.landmark
-    assert np.allclose(_goal_point(env.expert_grid, env.house, lm), episode.goal)
+    assert np.allclose(goal_point(env.expert_grid, env.house, lm), episode.goal)
     agent = env.world.agent
     agent.dir = math.atan2(-(lm.z - agent.pos[2]), lm.x - agent.pos[0]) + math.pi  # facing away
     teacher.seen = False
@@ -169,7 +170,7 @@ def test_the_teacher_rejects_an_unknown_approach():
 
 def test_patch_change_and_the_oracle_keep_the_goal_patches():
     from pruners import TokenBatch
-    from tools.zoo_sanity import OraclePruner, patch_change
+    from zoo.oracle import OraclePruner, patch_change
 
     a = np.zeros((16, 16, 3), dtype=np.uint8)
     b = a.copy()
@@ -219,7 +220,7 @@ def test_pruned_views_keep_the_budget_and_the_goal():
 def test_a_pruned_training_view_scores_what_the_pruned_agent_computes():
     """The first target position's logits of a pruned view are the agent's own logits on a call that
     keeps the same patches (at their unpruned positions: `keep_positions`)."""
-    from tools.zoo_sanity import OraclePruner, frame_indices
+    from zoo.oracle import OraclePruner, frame_indices
 
     rng = np.random.default_rng(3)
     frames = rng.integers(0, 256, (5, 112, 112, 3), dtype=np.uint8)
@@ -234,8 +235,8 @@ def test_a_pruned_training_view_scores_what_the_pruned_agent_computes():
     with frame_indices(m, oracle):
         for f in frames:
             m.act(f)
-    assert m.last_call["step"] == 4 and m.last_call["history"] == [0, 1, 2, 3]
-    assert m.last_call["kept_current"] == view[-1].tolist()
+    assert m.last_call.step == 4 and m.last_call.history == [0, 1, 2, 3]
+    assert m.last_call.kept_current == view[-1].tolist()
     with torch.no_grad():
         logits, _ = target_logits(m, [(ro, 4, [1, 0])], [view])
     torch.testing.assert_close(logits[0], m.last_logits[0], rtol=1e-4, atol=1e-4)
@@ -365,7 +366,7 @@ def test_update_helpers_compute_their_shares_at_the_current_weights():
         for p in m.parameters():
             p.mul_(1.1)
     here, g_here = _gradients(m, items, None, procs=2)
-    with spawn_pool(1, train_zoo._helper_start, (old,)) as pool:
+    with spawn_pool(1, train_zoo.helper_start, (old,)) as pool:
         loss, g = _gradients(m, items, None, procs=2, pool=pool)
     assert loss == pytest.approx(here, rel=1e-5) and g.keys() == g_here.keys()
     for name, grad in g_here.items():
@@ -449,7 +450,7 @@ def _short_run_config(**settings):
 def test_the_composed_trainer_config_logs_to_stdout_only_and_is_the_file_without_hydras_keys():
     from hydra import compose, initialize_config_dir
 
-    with initialize_config_dir(config_dir=str(train_zoo.ROOT / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="train_zoo", return_hydra_config=True)
     assert list(cfg.hydra.job_logging.handlers) == ["console"]  # no train_zoo.log in `out`
     task = OmegaConf.to_container(cfg)
@@ -458,7 +459,7 @@ def test_the_composed_trainer_config_logs_to_stdout_only_and_is_the_file_without
 
 
 def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
-    from tools.train_zoo import train
+    from zoo.trainer import train
 
     cfg = _short_run_config(update_procs=2)  # the shipped recipe's settings: pruned views, 2 update processes
     report = train(cfg, tmp_path)
@@ -483,14 +484,15 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
 
 @pytest.mark.parametrize("keep", ["best", "last"])
 def test_keep_best_saves_the_best_held_out_rounds_weights(tmp_path, monkeypatch, keep):
-    import tools.train_zoo as tz
+    import zoo.trainer as tz
 
     scores = iter([50.0, 40.0])
     saved = []
     monkeypatch.setattr(tz, "evaluate", lambda *a: {"success": next(scores), "spl": 0.0})
     monkeypatch.setattr(
-        "tools.make_tiny_checkpoint.save_streamvln",
-        lambda model, out, tower: saved.append({k: v.clone() for k, v in model.state_dict().items()}),
+        tz.StreamVLN,
+        "save_pretrained",
+        lambda model, out: saved.append({k: v.clone() for k, v in model.state_dict().items()}),
     )
     cfg = _short_run_config(keep=keep)
     report = tz.train(cfg, tmp_path)
@@ -503,7 +505,7 @@ def test_keep_best_saves_the_best_held_out_rounds_weights(tmp_path, monkeypatch,
 
 def test_rollouts_and_checks_in_worker_processes_equal_those_in_process():
     from eval.envs.miniworld import load_miniworld
-    from tools.train_zoo import Workers, evaluate, rollout_seed
+    from zoo.trainer import Workers, evaluate, rollout_seed
 
     env, _ = _goal_env()
     episodes = load_miniworld("train", 3, "goal")
@@ -522,7 +524,7 @@ def test_rollouts_and_checks_in_worker_processes_equal_those_in_process():
 
 def test_a_rollout_on_views_acts_on_the_goal_patches_and_restores_the_pruner():
     from eval.envs.miniworld import load_miniworld
-    from tools.train_zoo import rollout
+    from zoo.trainer import rollout
 
     env, _ = _goal_env()
     env.max_steps = 1  # one call, on a first frame that shows the goal (2 patches of 64)
@@ -536,13 +538,13 @@ def test_a_rollout_on_views_acts_on_the_goal_patches_and_restores_the_pruner():
     ro = rollout(env, episode, model, 0.5, np.random.default_rng(0), cfg, True)
     assert ro.view == 0.9 and model.pruner is unpruned and "visual_tokens" not in vars(model)
     goal = set(np.flatnonzero(ro.goal_change[0]).tolist())
-    assert model.last_call["step"] == 0 and len(goal) == 2
-    assert len(model.last_call["kept_current"]) == 6 and goal <= set(model.last_call["kept_current"])
+    assert model.last_call.step == 0 and len(goal) == 2
+    assert len(model.last_call.kept_current) == 6 and goal <= set(model.last_call.kept_current)
 
 
 def test_dagger_rollouts_stop_within_dagger_stop_and_expert_rollouts_within_teacher_stop():
     from eval.envs.miniworld import load_miniworld
-    from tools.train_zoo import rollout
+    from zoo.trainer import rollout
 
     env, _ = _goal_env()
     episode = load_miniworld("train", 1, "goal")[0]
@@ -560,7 +562,7 @@ def test_dagger_rollouts_stop_within_dagger_stop_and_expert_rollouts_within_teac
 
 
 def test_stop_distances_must_lie_inside_the_success_radius():
-    from tools.train_zoo import stage_config
+    from zoo.trainer import stage_config
 
     cfg = OmegaConf.create({"success_distance": 1.0, "max_steps": 120, "teacher_stop": 0.5, "dagger_stop": None})
     assert stage_config(cfg, OmegaConf.create({"style": "goal", "episodes": 5})).dagger_stop is None
@@ -572,11 +574,10 @@ def test_stop_distances_must_lie_inside_the_success_radius():
 
 
 def test_the_sanity_check_gives_the_same_means_in_worker_processes(tmp_path):
-    from tools.make_tiny_checkpoint import save_streamvln
-    from tools.zoo_sanity import sanity
+    from zoo.sanity import sanity
 
     _goal_env()
-    save_streamvln(StreamVLN.from_preset("zoo_miniworld", seed=0), tmp_path, tower="stprune/siglip-zoo_miniworld")
+    StreamVLN.from_preset("zoo_miniworld", seed=0).save_pretrained(tmp_path, tower="stprune/siglip-zoo_miniworld")
     args = (str(tmp_path), "goal", 3, 0.9, 1.0, 5)
     with pytest.raises(ValueError, match="modes must be a non-empty subset of full, blind, random, oracle"):
         sanity(*args, modes=("full", "best"))
@@ -587,7 +588,7 @@ def test_the_sanity_check_gives_the_same_means_in_worker_processes(tmp_path):
 
 
 def test_the_action_table_buckets_steps_by_goal_patches_and_counts_teacher_by_agent():
-    from tools.zoo_sanity import action_table
+    from zoo.sanity import action_table
 
     steps = [(0, 2, 2), (0, 1, 2), (2, 1, 1), (4, 3, 1), (4, 3, 3), (4, 0, 0), (9, 1, 1)]
     table = action_table(steps)
@@ -600,11 +601,10 @@ def test_the_action_table_buckets_steps_by_goal_patches_and_counts_teacher_by_ag
 
 
 def test_the_sanity_check_logs_one_teacher_label_per_executed_step(tmp_path):
-    from tools.make_tiny_checkpoint import save_streamvln
-    from tools.zoo_sanity import sanity
+    from zoo.sanity import sanity
 
     _goal_env()
-    save_streamvln(StreamVLN.from_preset("zoo_miniworld", seed=0), tmp_path, tower="stprune/siglip-zoo_miniworld")
+    StreamVLN.from_preset("zoo_miniworld", seed=0).save_pretrained(tmp_path, tower="stprune/siglip-zoo_miniworld")
     res = sanity(str(tmp_path), "goal", 2, 0.9, 1.0, 4, modes=("full", "oracle"), actions=True)
     for mode in ("full", "oracle"):
         table = res[mode]["actions"]
@@ -616,7 +616,7 @@ def test_the_sanity_check_logs_one_teacher_label_per_executed_step(tmp_path):
 
 
 def test_the_paired_gap_is_the_mean_difference_with_its_own_error():
-    from tools.zoo_sanity import paired_gap
+    from zoo.sanity import paired_gap
 
     a = [{"success": v} for v in (1, 1, 0, 1)]
     b = [{"success": v} for v in (0, 1, 0, 0)]
@@ -630,7 +630,7 @@ def test_the_paired_gap_is_the_mean_difference_with_its_own_error():
 
 def test_goal_removed_takes_out_the_goal_landmark_even_when_another_object_is_nearer_the_goal_point():
     from eval.envs.miniworld import load_miniworld
-    from tools.zoo_sanity import GoalRemoved, goal_landmark
+    from zoo.oracle import GoalRemoved, goal_landmark
 
     env, _ = _goal_env()
     env.reset(load_miniworld("val_unseen", 91, "goal")[90])  # another object stands nearer its goal point
@@ -651,7 +651,7 @@ def test_goal_removed_takes_out_the_goal_landmark_even_when_another_object_is_ne
 @pytest.mark.parametrize("kind", ["key", "medkit"])  # a coloured object and a mesh one
 def test_goal_removed_renders_the_frame_without_the_goal_object(kind):
     from eval.envs.miniworld import load_miniworld
-    from tools.zoo_sanity import GoalRemoved, goal_landmark, patch_change
+    from zoo.oracle import GoalRemoved, goal_landmark, patch_change
 
     env, _ = _goal_env()
     for episode in load_miniworld("val_unseen", 30, "goal"):
@@ -669,7 +669,7 @@ def test_goal_removed_renders_the_frame_without_the_goal_object(kind):
 
 
 def test_a_stage_sets_its_own_success_radius_and_step_limit():
-    from tools.train_zoo import stage_config
+    from zoo.trainer import stage_config
 
     cfg = OmegaConf.create({"success_distance": 1.0, "max_steps": 120, "lr": 1e-3})
     r2r = stage_config(
@@ -685,7 +685,7 @@ def test_a_stage_sets_its_own_success_radius_and_step_limit():
 
 
 def test_a_stage_sets_its_own_training_sizes():
-    from tools.train_zoo import stage_config
+    from zoo.trainer import stage_config
 
     sizes = {"bc_epochs": 2, "dagger_rounds": 4, "dagger_episodes": 300, "dagger_steps": 1000}
     cfg = OmegaConf.create({"success_distance": 1.0, "max_steps": 120, **sizes})
@@ -701,7 +701,7 @@ def test_a_curriculum_goes_on_from_the_kept_round_with_each_stages_settings(tmp_
     """Goal episodes, then R2R-like ones at their own radius and step limit; with `keep: best` the
     second stage starts from the first stage's best held-out round, not its last; with `replay` it
     also trains on the first stage's rollouts."""
-    import tools.train_zoo as tz
+    import zoo.trainer as tz
 
     scores = iter([50.0, 40.0, 10.0, 20.0])  # stage 1 keeps round 0
     radii, starts, ends, datas, real_fit = [], [], [], [], tz.fit
@@ -732,7 +732,7 @@ def test_a_curriculum_goes_on_from_the_kept_round_with_each_stages_settings(tmp_
 
 
 def test_with_ema_the_averaged_weights_act_are_checked_and_saved(tmp_path, monkeypatch):
-    import tools.train_zoo as tz
+    import zoo.trainer as tz
 
     checked, ends, real_fit = [], [], tz.fit
     monkeypatch.setattr(
@@ -767,7 +767,7 @@ def test_with_ema_the_averaged_weights_act_are_checked_and_saved(tmp_path, monke
 def test_a_stage_without_updates_only_collects_rollouts_for_the_next(tmp_path, monkeypatch):
     """`bc_epochs: 0, dagger_rounds: 0`: the stage checks the model it was given and keeps it
     unchanged; with `replay` the next stage trains on that stage's expert rollouts too."""
-    import tools.train_zoo as tz
+    import zoo.trainer as tz
 
     scores, datas, real_fit = iter([30.0, 10.0, 20.0]), [], tz.fit
     monkeypatch.setattr(tz, "evaluate", lambda model, workers, eps: {"success": next(scores), "spl": 0.0})
@@ -796,7 +796,7 @@ def test_a_stage_without_updates_only_collects_rollouts_for_the_next(tmp_path, m
 def test_an_interrupted_run_resumes_from_its_last_check_to_the_same_weights(tmp_path, monkeypatch):
     """Killed during stage 2's first DAgger round, then `resume: true`: stage 1's rollouts (for `replay`)
     and stage 2's are collected again, and the run ends as the uninterrupted one did."""
-    import tools.train_zoo as tz
+    import zoo.trainer as tz
 
     r2r = {"style": "r2r", "episodes": 2, "success_distance": 3.0, "max_steps": 8}
     settings = dict(ema=0.5, replay=True, keep="last", dagger_rounds=2, dagger_steps=2)
@@ -830,7 +830,7 @@ def test_an_interrupted_run_resumes_from_its_last_check_to_the_same_weights(tmp_
 
 
 def test_resuming_with_other_settings_names_them(tmp_path):
-    import tools.train_zoo as tz
+    import zoo.trainer as tz
 
     cfg = _short_run_config(dagger_rounds=0)
     torch.save({"config": OmegaConf.to_container(cfg)}, tmp_path / "resume.pt")

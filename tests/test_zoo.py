@@ -11,7 +11,7 @@ ZOO = Path(__file__).resolve().parents[1] / "zoo" / "streamvln_zoo_miniworld"
 
 def test_the_zoo_agent_loads_with_its_preset_shapes_and_reaches_recorded_goals():
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
-    from eval.run import run_episode
+    from eval.loop import run_episode
 
     model = StreamVLN.from_pretrained(str(ZOO), dtype="float32")
     assert (model.grid, model.window_size, model.num_history, model.spatial_pool) == (12, 4, 1, "none")

@@ -29,20 +29,15 @@ import subprocess
 import sys
 import time
 from contextlib import contextmanager
-from pathlib import Path
 
 import httpx
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tools"))
-
-from robot_client import encode  # noqa: E402
-from serve import ServerThread, build_app, build_backend, rgb_image  # noqa: E402
-
-from eval.streaming import StreamingAgent  # noqa: E402
+from eval.paths import ROOT
+from eval.serving.agent import StreamingAgent
+from eval.serving.app import ServerThread, build_app, build_backend, rgb_image
+from eval.serving.client import encode
 
 INSTRUCTION = "Walk out of the bedroom into the hallway and stop next to the red box."
 

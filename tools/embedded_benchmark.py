@@ -2,7 +2,7 @@
 ratio, on held-out MiniWorld goal episodes), how each run fails, the efficiency table and Figure 1.
 
     python tools/embedded_benchmark.py                 # the shipped agent: runs in outputs/embedded, results/embedded
-    python tools/embedded_benchmark.py --checkpoint /work/runs/w1l2 --runs /tmp/t1 --out /tmp/t1/results
+    python tools/embedded_benchmark.py --checkpoint outputs/zoo --runs outputs/t1 --out outputs/t1/results
     python tools/embedded_benchmark.py --dry-run        # print the commands
 
 The evaluation runs (`eval/run.py`, one folder `<pruner>_r<ratio>` each under `--runs`) go `--jobs` at a time,
@@ -23,7 +23,8 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from eval.paths import ROOT
+
 PRUNERS = (
     "ours",
     "sparsevlm",

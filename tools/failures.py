@@ -1,6 +1,6 @@
 """How the embedded agent fails: the episodes of MiniWorld evaluation runs by outcome.
 
-    python tools/failures.py /work/runs/table1 [--out results/embedded] [--near 2.0] [--workers 2]
+    python tools/failures.py outputs/embedded [--out results/embedded] [--near 2.0] [--workers 2]
 
 Reads the run folders of `eval/run.py` under the given paths (as `tools/collect.py` finds them),
 read-only, and sorts every episode into one outcome, the first that applies:
@@ -22,87 +22,11 @@ and `failures.csv` to `--out` when given.
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 
-import numpy as np
-
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from eval.distributed import spawn_pool  # noqa: E402
-from eval.envs.miniworld import Landmark, MiniWorldVLN, load_miniworld  # noqa: E402
-from tools.collect import display_name, find_run_folders, load_run, method_order, read_yaml  # noqa: E402
-from tools.zoo_sanity import goal_landmark  # noqa: E402
-
-OUTCOMES = ("success", "other_object", "stopped_after_reaching", "stopped_short", "walked_past", "searching")
-
-
-def surface_distance(lm: Landmark, x: float, z: float) -> float:
-    """Distance (m) from the floor point (x, z) to the landmark's surface (its footprint circle)."""
-    return max(float(np.hypot(lm.x - x, lm.z - z)) - lm.radius, 0.0)
-
-
-def outcome(record: dict, final: np.ndarray, goal: Landmark, landmarks: list[Landmark], near: float) -> str:
-    """The outcome (see the module docstring) of an episode record that ended at `final` (x, y, z)."""
-    if near <= 0:
-        raise ValueError(f"near must be > 0 m, got {near!r}")
-    if record["success"]:
-        return "success"
-    reached = bool(record["oracle_success"])
-    if not (record["actions"] and record["actions"][-1] == 0):
-        return "walked_past" if reached else "searching"
-    x, z = float(final[0]), float(final[2])
-    to_goal = surface_distance(goal, x, z)
-    others = [surface_distance(lm, x, z) for lm in landmarks if lm != goal]
-    if others and min(others) < min(to_goal, near):
-        return "other_object"
-    return "stopped_after_reaching" if reached else "stopped_short"
-
-
-def _env(cfg: dict) -> MiniWorldVLN:
-    env = dict(cfg.get("env") or {})
-    if env.pop("name", "miniworld") != "miniworld":
-        raise ValueError(f"failures needs MiniWorld runs, got env {cfg['env']['name']!r}")
-    env["image_size"] = 32  # positions do not depend on the frame size
-    return MiniWorldVLN(**env)
-
-
-def run_outcomes(folder: Path, near: float, warnings: list[str]) -> tuple[str, float, list[str]]:
-    """(method, ratio, the outcome of every finished episode) of one run folder."""
-    run = load_run(folder, warnings)
-    cfg = read_yaml(folder / "config.yaml")
-    data = cfg.get("dataset") or {}
-    if not str(data.get("name", "")).startswith("miniworld"):
-        raise ValueError(f"{folder}: failures needs MiniWorld runs, got dataset {data.get('name')!r}")
-    env = _env(cfg)
-    episodes = {e.episode_id: e for e in load_miniworld(data["split"], int(data["count"]), data["style"])}
-    found = []
-    for rec in run.records:
-        recorded = rec.get("final_position")
-        final = env.replay(episodes[rec["episode_id"]], [] if recorded else rec["actions"])  # starts the episode
-        if recorded:
-            final = np.asarray(recorded, dtype=np.float64)
-        found.append(outcome(rec, final, goal_landmark(env), env.house.landmarks, near))
-    return run.method, run.ratio, found
-
-
-def _outcomes(task: tuple[Path, float]) -> tuple[tuple[str, float, list[str]], list[str]]:
-    warnings: list[str] = []
-    return run_outcomes(*task, warnings), warnings
-
-
-def table(rows: list[tuple[str, float, list[str]]]) -> str:
-    """Markdown: one row per (method, ratio, outcomes), percent of its episodes per outcome."""
-    head = "| method | ratio | episodes | " + " | ".join(OUTCOMES) + " |"
-    lines = [head, "|" + "---|" * (len(OUTCOMES) + 3)]
-    for method, ratio, found in rows:
-        shares = [100.0 * found.count(o) / max(len(found), 1) for o in OUTCOMES]
-        lines.append(
-            f"| {display_name(method)} | {ratio:g} | {len(found)} | " + " | ".join(f"{s:.1f}" for s in shares) + " |"
-        )
-    return "\n".join(lines) + "\n"
+from eval.analysis.failures import outcome_rows, table, write_outputs
+from eval.analysis.tables import find_run_folders
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -117,30 +41,12 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"no run folders under {', '.join(args.paths)}")
     if args.workers < 1:
         raise SystemExit(f"--workers must be >= 1, got {args.workers}")
-    tasks = [(folder, args.near) for folder in folders]
-    if args.workers > 1:
-        with spawn_pool(min(args.workers, len(tasks))) as pool:
-            done = pool.map(_outcomes, tasks)
-    else:
-        done = [_outcomes(t) for t in tasks]
-    rows, warnings = [row for row, _ in done], [w for _, found in done for w in found]
-    rows.sort(key=lambda r: (method_order(r[0]), r[1]))
-    text = table(rows)
+    rows, warnings = outcome_rows(folders, args.near, args.workers)
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
-    print(text, end="")
+    print(table(rows), end="")
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "failures.md").write_text(text)
-        with open(out / "failures.csv", "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(["method", "ratio", "outcome", "episodes", "percent"])
-            for method, ratio, found in rows:
-                for o in OUTCOMES:
-                    writer.writerow(
-                        [method, ratio, o, found.count(o), round(100.0 * found.count(o) / max(len(found), 1), 2)]
-                    )
+        write_outputs(rows, args.out)
 
 
 if __name__ == "__main__":

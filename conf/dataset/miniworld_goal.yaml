@@ -2,6 +2,7 @@
 # curriculum stage, scored as it was trained: success within 1 m (the 3 m VLN radius would count most
 # starts) and 120 steps (the teacher needs ~26); the env takes both from here.
 name: miniworld_goal
+loader: miniworld   # eval.datasets registry
 split: val_unseen
 count: 300
 style: goal

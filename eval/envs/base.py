@@ -76,3 +76,31 @@ class VLNEnv:
 
     def observe(self) -> np.ndarray:
         raise NotImplementedError
+
+
+ENVS: dict[str, type[VLNEnv]] = {}
+
+
+def register_env(name: str):
+    """Class decorator: register a `VLNEnv` subclass under `name` (= `conf/env/<name>.yaml`)."""
+
+    def wrap(cls: type[VLNEnv]) -> type[VLNEnv]:
+        if not (isinstance(cls, type) and issubclass(cls, VLNEnv)):
+            raise TypeError(f"register_env({name!r}) takes a VLNEnv subclass, got {cls!r}")
+        if name in ENVS:
+            raise ValueError(f"env {name!r} is already registered ({ENVS[name].__name__})")
+        ENVS[name] = cls
+        return cls
+
+    return wrap
+
+
+def list_envs() -> list[str]:
+    return sorted(ENVS)
+
+
+def build_env(name: str, **cfg) -> VLNEnv:
+    """An environment by registry name; an unknown name raises `KeyError` listing the valid ones."""
+    if name not in ENVS:
+        raise KeyError(f"unknown env {name!r}; valid names: {', '.join(list_envs())}")
+    return ENVS[name](**cfg)

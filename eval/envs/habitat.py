@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets import Episode
-from .base import FORWARD_M, TURN_DEG, VLNEnv
+from ..paths import ROOT
+from .base import FORWARD_M, TURN_DEG, VLNEnv, register_env
 
-ROOT = Path(__file__).resolve().parents[2]
 PRESETS = {"streamvln": {"width": 640, "height": 480, "hfov": 79}, "navila": {"width": 512, "height": 512, "hfov": 90}}
 ACTIONS = {1: "move_forward", 2: "turn_left", 3: "turn_right"}
 INSTALL_HINT = (
@@ -99,6 +99,7 @@ def sim_configuration(hs, scene: str, width: int, height: int, hfov: float, **ag
     return hs.Configuration(sim_cfg, [agent_cfg])
 
 
+@register_env("habitat")
 class HabitatVLN(VLNEnv):
     """The environment (see `VLNEnv`) in a Habitat scene: `reset(episode)` loads the episode's scene
     (kept while consecutive episodes share it) and places the agent at the start pose; `position` is

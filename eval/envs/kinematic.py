@@ -10,9 +10,10 @@ import math
 import numpy as np
 
 from ..datasets import Episode
-from .base import FORWARD_M, TURN_DEG, VLNEnv, yaw_of
+from .base import FORWARD_M, TURN_DEG, VLNEnv, register_env, yaw_of
 
 
+@register_env("kinematic")
 class KinematicEnv(VLNEnv):
     def _start(self, episode: Episode) -> None:
         self.position = episode.start_position.astype(np.float64).copy()

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..datasets import Episode
-from .base import FORWARD_M, TURN_DEG, VLNEnv, yaw_of
+from .base import FORWARD_M, TURN_DEG, VLNEnv, register_env, yaw_of
 
 CELL = 0.1
 AGENT_RADIUS, EXPERT_CLEARANCE = 0.4, 0.15  # the expert keeps this much more room than it needs
@@ -356,6 +356,7 @@ def _yaw_to_quaternion(dir_rad: float) -> list[float]:
     return [0.0, math.sin(yaw / 2), 0.0, math.cos(yaw / 2)]
 
 
+@register_env("miniworld")
 class MiniWorldVLN(VLNEnv):
     """The environment (see `VLNEnv`), with `position` (x, 0, z) and `geodesic(p)` to the goal.
     `camera_height` (m) and `hfov` (degrees; the frames are square) set the agent's camera; the defaults
@@ -478,7 +479,7 @@ STYLES = {"r2r": (6.0, 12.0, 7), "rxr": (12.0, 30.0, 20), "goal": (3.0, 6.0, 5)}
 GOAL_PHRASES = ["Go to the {} and stop.", "Walk to the {} and stop there.", "Find the {} and stop next to it."]
 
 
-def _heading(a: np.ndarray, b: np.ndarray) -> float:
+def heading_to(a: np.ndarray, b: np.ndarray) -> float:
     """MiniWorld heading from a to b (dir_vec = (cos d, 0, -sin d); larger d is further left)."""
     return math.atan2(-(b[2] - a[2]), b[0] - a[0])
 
@@ -525,9 +526,9 @@ def describe_path(
     for n, (room, a, b) in enumerate(segs):
         first, last = n == 0, n == len(segs) - 1
         pts = locations[a : b + 1]
-        h_in = heading if first else _heading(pts[0], pts[min(4, len(pts) - 1)])
+        h_in = heading if first else heading_to(pts[0], pts[min(4, len(pts) - 1)])
         target = np.array([goal.x, 0.0, goal.z]) if last else pts[-1]
-        h_out = _heading(pts[max(len(pts) - 5, 0)] if not last else pts[0], target)
+        h_out = heading_to(pts[max(len(pts) - 5, 0)] if not last else pts[0], target)
         turn = _turn(h_out - h_in)
         passed = []
         for lm in house.landmarks:
@@ -572,7 +573,7 @@ def describe_path(
     return " ".join(sentences)
 
 
-def _goal_point(grid: Grid, house: House, lm: Landmark) -> np.ndarray:
+def goal_point(grid: Grid, house: House, lm: Landmark) -> np.ndarray:
     """A reachable point about a metre in front of the landmark, towards its room's middle."""
     x0, x1, z0, z1 = house.rooms[lm.room]
     d = np.array([(x0 + x1) / 2 - lm.x, (z0 + z1) / 2 - lm.z])
@@ -632,7 +633,7 @@ def generate_episodes(split: str, count: int, style: str = "r2r", per_house: int
         if house_seed not in fields:
             house = make_house(house_seed)
             grid = Grid(house, AGENT_RADIUS + EXPERT_CLEARANCE)
-            goals = [_goal_point(grid, house, lm) for lm in house.landmarks]
+            goals = [goal_point(grid, house, lm) for lm in house.landmarks]
             fields = {house_seed: (house, grid, goals, [grid.distance_field(g[0], g[2]) for g in goals])}
         house, grid, goals, goal_fields = fields[house_seed]
         best = None

@@ -3,20 +3,19 @@
     agent = StreamingAgent(build_agent(cfg), "Walk out of the kitchen and stop at the red box.")
     result = agent.step(rgb)  # -> StepResult: the actions to execute before the next frame
 
-A backend (`models.StreamVLN`, `models.NaVILA`) keeps its episode in its own attributes (the frame
-cache, the KV-cache window, the action queue, the runner's next position). `EpisodeState` holds one
-episode's copy of them; each `StreamingAgent.step` swaps its state into the backend under the
-backend's lock, runs it and takes the state back, so episodes on one backend cannot interfere.
+A backend (`models.Backend`) keeps its episode in its own attributes (the frame cache, the KV-cache
+window, the action queue, the runner's next position). `models.EpisodeState` holds one episode's copy of
+them; each `StreamingAgent.step` swaps its state into the backend under the backend's lock, runs it and
+takes the state back, so episodes on one backend cannot interfere.
 Pruners keep no state across model calls (`Pruner.reset` is per episode and a no-op for all).
 
-Modes: `step` (one action per frame: the simulator loop of `eval/run.py`, action for action) and
+Modes: `step` (one action per frame: the simulator loop of `eval.loop`, action for action) and
 `chunk` (the rest of the model's plan per frame; the frame stands in for the observations of the
 queued steps, as StreamVLN's real-world server does, so steps and windows advance per action).
 """
 
 from __future__ import annotations
 
-import inspect
 import threading
 import time
 import weakref
@@ -25,11 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from models.frames import FrameCache
+from models import Backend
 
 ACTION_NAMES = ("STOP", "FORWARD", "LEFT", "RIGHT")  # VLN-CE ids 0, 1, 2, 3
 MODES = ("chunk", "step")
-BACKEND_API = ("reset", "act", "frames", "runner", "queue", "last_call")
 MAX_SIDE = 4096
 
 _LOCKS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -102,37 +100,6 @@ class StepResult:
         return asdict(self)
 
 
-class EpisodeState:
-    """One episode's backend attributes (the backend's `EPISODE_STATE`, those it lacks recorded as
-    absent) and the LLM runner's next position."""
-
-    def __init__(self, values: dict[str, Any], position: int):
-        self.values, self.position = values, position
-
-    @classmethod
-    def fresh(cls, backend, instruction: str) -> "EpisodeState":
-        """A new episode with its own frame cache (the backend must be held)."""
-        old = backend.frames
-        backend.frames = FrameCache(old.encode, old.image_size)
-        backend.reset(instruction)
-        return cls.capture(backend)
-
-    @classmethod
-    def capture(cls, backend) -> "EpisodeState":
-        return cls(
-            {k: backend.__dict__[k] for k in backend.EPISODE_STATE if k in backend.__dict__},
-            backend.runner.next_position,
-        )
-
-    def restore(self, backend) -> None:
-        for k in backend.EPISODE_STATE:
-            if k in self.values:
-                setattr(backend, k, self.values[k])
-            else:
-                backend.__dict__.pop(k, None)
-        backend.runner.next_position = self.position
-
-
 class StreamingAgent:
     """One episode of `backend` (a StreamVLN / NaVILA agent, possibly shared): `step(rgb)` -> the
     actions to execute before the next frame. `max_steps` bounds the episode (VLN-CE: 500);
@@ -147,9 +114,8 @@ class StreamingAgent:
         max_steps: int = 500,
         image_size: tuple[int, int] | None = None,
     ):
-        missing = [a for a in BACKEND_API if not hasattr(backend, a)]
-        if missing:
-            raise TypeError(f"backend {type(backend).__name__} lacks {missing}; use a models backend")
+        if not isinstance(backend, Backend):
+            raise TypeError(f"backend must be a models.Backend, got {type(backend).__name__}")
         if not isinstance(instruction, str) or not instruction.strip():
             raise ValueError(f"instruction must be a non-empty string, got {instruction!r}")
         if mode not in MODES:
@@ -159,15 +125,13 @@ class StreamingAgent:
         self.backend, self.instruction, self.mode, self.max_steps = backend, instruction, mode, max_steps
         self.image_size = None if image_size is None else tuple(int(s) for s in image_size)
         self.lock = backend_lock(backend)
-        params = inspect.signature(backend.act).parameters
-        self.extras = {k for k in ("depth", "pose") if k in params}
         self.steps, self.done, self.failed = 0, False, False
         with self.lock:
-            self.state = EpisodeState.fresh(backend, instruction)
+            self.state = backend.new_episode(instruction)
 
     def step(self, rgb: np.ndarray, depth: Any = None, pose: Any = None) -> StepResult:
-        """Observe one RGB frame (optional depth and 4 x 4 pose, passed on only to backends whose
-        `act` takes them) and return the actions to execute before the next frame."""
+        """Observe one RGB frame (optional depth and 4 x 4 pose, checked and passed on to backends that
+        declare them in `OBSERVATIONS`) and return the actions to execute before the next frame."""
         if self.done:
             reason = "called STOP" if self.steps < self.max_steps else f"reached max_steps={self.max_steps}"
             reason = "a step failed" if self.failed else reason
@@ -175,10 +139,10 @@ class StreamingAgent:
         rgb = check_frame(rgb, self.image_size)
         self.image_size = self.image_size or rgb.shape[:2]
         depth, pose = check_depth_pose(depth, pose, self.image_size)
-        kwargs = {k: v for k, v in (("depth", depth), ("pose", pose)) if k in self.extras}
+        kwargs = {k: v for k, v in (("depth", depth), ("pose", pose)) if k in self.backend.OBSERVATIONS}
         with self.lock:
             start = time.perf_counter()
-            self.state.restore(self.backend)
+            self.backend.restore_episode(self.state)
             before = self.backend.last_call
             try:
                 actions = [self.backend.act(rgb, **kwargs)]
@@ -193,13 +157,13 @@ class StreamingAgent:
             except BaseException:  # the episode state may be half-updated: the episode ends here
                 self.done = self.failed = True
                 raise
-            self.state = EpisodeState.capture(self.backend)
+            self.state = self.backend.episode_state()
             latency = (time.perf_counter() - start) * 1e3
         self.steps += len(actions)
         self.done = actions[-1] == 0 or self.steps >= self.max_steps
         called = call is not before
-        kept_cur = call.get("kept_current") if called else None
-        kept_hist = call.get("kept_history") if called else None
+        kept_cur = call.kept_current if called else None
+        kept_hist = call.kept_history if called else None
         return StepResult(
             actions=actions,
             action_names=[ACTION_NAMES[a] for a in actions],
@@ -207,7 +171,7 @@ class StreamingAgent:
             latency_ms=latency,
             kept_current=None if kept_cur is None else len(kept_cur),
             kept_history=None if kept_hist is None else len(kept_hist),
-            output=call.get("output") if called else None,
+            output=call.output if called else None,
             steps=self.steps,
             done=self.done,
         )

@@ -1,0 +1,232 @@
+"""The experiment loop: `evaluate(cfg, out)` runs (or resumes) one evaluation; `eval/run.py` is its Hydra
+entry point.
+
+Each run folder (`${pruner.name}_r${ratio}`) holds the resolved `config.yaml`, `episodes.jsonl`
+(one record per finished episode, durable) and `summary.json`. Rerunning a folder resumes it. A job
+that fails writes `failed.txt` in its folder; in a sweep the other jobs go on.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import re
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from eval import distributed
+from eval.datasets import Episode, load_dataset
+from eval.distributed import rank_and_world, shard
+from eval.envs import build_env
+from eval.metrics import aggregate, episode_metrics
+from eval.paths import ROOT, project_path
+from eval.records import RunLog
+from models import backend_class
+from pruners import build_pruner
+
+
+def model_settings(model_cfg: DictConfig) -> dict:
+    """The `model` config group as a dict, null entries dropped: null means the checkpoint's or
+    preset's own value (e.g. `spatial_pool`)."""
+    return {k: v for k, v in OmegaConf.to_container(model_cfg, resolve=True).items() if v is not None}
+
+
+def build_agent(cfg: DictConfig, device: str | None = None):
+    """The backend with its pruner: from a checkpoint folder if given, else the seeded preset."""
+    params = OmegaConf.to_container(cfg.pruner, resolve=True)
+    pruner = build_pruner(params.pop("name"), ratio=cfg.ratio, keep=cfg.keep, seed=cfg.seed, **params)
+    model = model_settings(cfg.model)
+    name, preset, checkpoint = model.pop("name"), model.pop("preset", None), model.pop("checkpoint", None)
+    dtype, device = model.pop("dtype"), device or model.pop("device")
+    model.pop("device", None)
+    cls = backend_class(name)
+    if checkpoint:
+        return cls.from_pretrained(str(project_path(checkpoint)), pruner=pruner, dtype=dtype, device=device, **model)
+    return cls.from_preset(preset, seed=cfg.seed, pruner=pruner, **model).to(device)
+
+
+def run_episode(agent, env, episode: Episode) -> dict:
+    """Roll out one episode; returns its record (ids, instruction, metrics, final position, steps,
+    tokens, latency). Distances to the goal are geodesic where the env has `geodesic(p)`."""
+    obs = env.reset(episode)
+    agent.reset(episode.instruction)
+    positions, actions, latency, kept, kept_history = [env.position.copy()], [], [], [], []
+    while not env.done:
+        start = time.perf_counter()
+        action = agent.act(obs)
+        latency.append((time.perf_counter() - start) * 1e3)
+        actions.append(int(action))
+        call = agent.last_call
+        kept.append(len(call.kept_current or []) or None if call else None)
+        kept_history.append(len(call.kept_history or []) or None if call else None)
+        obs = env.step(action)
+        positions.append(env.position.copy())
+    metrics = episode_metrics(
+        np.stack(positions),
+        episode.dense_reference,
+        episode.goal,
+        env.stop_called,
+        env.success_distance,
+        distance_to_goal=getattr(env, "geodesic", None),
+    )
+    return {
+        "episode_id": episode.episode_id,
+        "trajectory_id": episode.trajectory_id,
+        "scene_id": episode.scene_id,
+        "instruction": episode.instruction,
+        **metrics,
+        "final_position": positions[-1].tolist(),
+        "actions": actions,
+        "latency_ms": latency,
+        "kept_current_tokens": kept,
+        "kept_history_tokens": kept_history,
+    }
+
+
+def source_commit(root: Path) -> str:
+    """The git commit of the code in `root` (`-dirty` with uncommitted changes to tracked files); in an export
+    made by `git archive` (no `.git`), the commit that `.git_archival.txt` was filled in with; else `unknown`."""
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+        status = ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"]
+        dirty = bool(subprocess.run(status, capture_output=True, text=True, timeout=10).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = "", False
+    if commit:
+        return commit + ("-dirty" if dirty else "")
+    archival = root / ".git_archival.txt"
+    if archival.exists():
+        for line in archival.read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "node" and re.fullmatch(r"[0-9a-f]{40}", value.strip()):
+                return value.strip()
+    return "unknown"
+
+
+def run_info(device: str) -> dict:
+    """What a result needs to be reproduced: versions, git commit, device and attention backend."""
+    import transformers
+
+    commit = source_commit(ROOT)
+    dev = torch.device(device)
+    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else (platform.processor() or platform.machine())
+    return {
+        "versions": {
+            "torch": torch.__version__,
+            "transformers": transformers.__version__,
+            "numpy": np.__version__,
+            "python": platform.python_version(),
+        },
+        "git_commit": commit,
+        "device": f"{dev.type}: {name}",
+        "attention": "sdpa (eager in the layer an attention-reading pruner uses)",
+    }
+
+
+def evaluate(cfg: DictConfig, out: Path) -> dict:
+    """Run (or resume) the evaluation in `out`; returns the summary. Under torchrun each rank runs its
+    shard of the episodes and rank 0 merges the records and writes the summary."""
+    rank, world = rank_and_world()
+    created = distributed.init(world)
+    try:
+        return _evaluate(cfg, Path(out), rank, world)
+    finally:
+        if created:
+            distributed.barrier()
+            torch.distributed.destroy_process_group()
+
+
+def _evaluate(cfg: DictConfig, out: Path, rank: int, world: int) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    if rank == 0:
+        OmegaConf.save(cfg, out / "config.yaml", resolve=True)
+    torch.manual_seed(cfg.seed)
+    episodes = load_dataset(cfg.dataset)
+    if cfg.limit is not None:
+        episodes = episodes[: int(cfg.limit)]
+    device = str(cfg.model.device)
+    if world > 1 and device == "cuda":
+        device = f"cuda:{os.environ.get('LOCAL_RANK', rank)}"
+    agent = build_agent(cfg, device)
+    env_cfg = OmegaConf.to_container(cfg.env, resolve=True)
+    if "image_size" in env_cfg and env_cfg["image_size"] is None:  # frames at the model's input size
+        env_cfg["image_size"] = int(agent.vision.config.image_size)
+    env = build_env(env_cfg.pop("name"), **env_cfg)
+    log = RunLog(out) if world == 1 else RunLog(out, name=f"episodes.rank{rank}.jsonl")
+    done = log.done_ids() | (RunLog(out).done_ids() if world > 1 else set())
+    info = {"pruner": cfg.pruner.name, "ratio": cfg.ratio, "model": cfg.model.name, "dataset": cfg.dataset.name}
+    info.update(run_info(device), world_size=world, image_size=env_cfg.get("image_size"))  # as rendered
+    logger = make_logger(cfg, out, info) if rank == 0 else None
+    try:
+        from tqdm import tqdm
+
+        bar = tqdm(shard(episodes, rank, world), desc=f"{cfg.pruner.name} r{cfg.ratio}", unit="ep", disable=rank > 0)
+        for episode in bar:
+            if episode.episode_id in done:
+                continue
+            record = run_episode(agent, env, episode)
+            log.append(record)
+            sr = 100 * np.mean([r["success"] for r in log.records])
+            spl = 100 * np.mean([r["spl"] for r in log.records])
+            bar.set_postfix(SR=f"{sr:.1f}", SPL=f"{spl:.1f}")
+            if logger is not None:
+                logger.log(_scalars(record))
+        distributed.barrier()
+        if rank > 0:
+            return {**aggregate(log.records), **info}
+        if world > 1:
+            log = distributed.merge_shards(out, [e.episode_id for e in episodes])
+        summary = log.write_summary(**info)
+        if logger is not None:
+            _log_results(logger, log.records, summary)
+        return summary
+    finally:
+        if logger is not None:
+            logger.finish()
+
+
+def _scalars(record: dict) -> dict:
+    """The numbers of an episode record (metrics, mean latency, mean kept tokens) for a logger."""
+    row = {k: float(v) for k, v in record.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    for key in ("latency_ms", "kept_current_tokens", "kept_history_tokens"):
+        values = [v for v in record.get(key) or [] if v is not None]
+        if values:
+            row[f"mean_{key}"] = float(np.mean(values))
+    return row
+
+
+def _log_results(logger, records: list[dict], summary: dict) -> None:
+    import wandb
+
+    rows = [_scalars(r) for r in records]
+    columns = ["episode_id", "instruction", *sorted({k for r in rows for k in r})]
+    table = wandb.Table(columns=columns)
+    for rec, row in zip(records, rows):
+        table.add_data(str(rec["episode_id"]), rec.get("instruction", ""), *[row.get(c) for c in columns[2:]])
+    logger.log({"episodes": table})
+    logger.summary.update({k: v for k, v in summary.items() if isinstance(v, (int, float, str))})
+
+
+def make_logger(cfg: DictConfig, out: Path, info: dict | None = None):
+    """A wandb run (offline unless WANDB_MODE says otherwise) for `logger=wandb`, else None."""
+    if cfg.logger.name == "none":
+        return None
+    if cfg.logger.name != "wandb":
+        raise KeyError(f"unknown logger {cfg.logger.name!r}; valid names: none, wandb")
+    import wandb
+
+    return wandb.init(
+        project=cfg.logger.project,
+        mode=os.environ.get("WANDB_MODE", cfg.logger.mode),
+        dir=str(out),
+        name=out.name,
+        config={**OmegaConf.to_container(cfg, resolve=True), "run_info": info or {}},
+        reinit="finish_previous",
+    )
