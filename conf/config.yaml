@@ -1,18 +1,20 @@
 # python eval/run.py pruner=ours ratio=0.9          (one run)
 # python eval/run.py -m pruner=ours,divprune ratio=0.7,0.8,0.9   (a sweep, one folder per job)
+# python eval/run.py +experiment=zoo_agent pruner=pdrop ratio=0.9  (a named recipe: conf/experiment/)
 defaults:
   - model: streamvln
   - pruner: ours
   - dataset: miniworld_goal
   - env: miniworld
   - logger: wandb
+  - paths: default
   - _self_
 
 ratio: 0.9        # fraction of visual tokens removed, in [0, 1)
 keep: null        # explicit kept tokens per frame (overrides ratio), e.g. 218 / 146 / 72
 seed: 0
 limit: null       # episodes (null: all)
-out_dir: outputs
+out_dir: ${paths.output_dir}
 
 hydra:
   run:

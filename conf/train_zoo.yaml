@@ -2,6 +2,7 @@
 preset: zoo_miniworld
 # The defaults train the shipped agent (zoo/streamvln_zoo_miniworld/README.md): 71 min on 2 CPU cores.
 defaults:
+  - logger: wandb                        # the shared group: wandb (offline) | none
   - override hydra/job_logging: stdout   # progress goes to stdout; no empty train_zoo.log in `out`
   - _self_
 vision:                    # tower shape and input size over the preset's (null: the preset's; +vision.<key>=... adds others)
@@ -68,8 +69,9 @@ device: cpu                # training device (rollout workers always run on the 
 max_minutes: 88            # this process's wall-clock budget: updates stop at it; no DAgger round starts that could
                            # not collect in time
 resume: false              # true: go on from the last held-out check of the run in `out` (its resume.pt; same settings,
-                           # up to out, max_minutes, tracker, workers, threads, device)
-tracker: wandb             # wandb (offline) | none
+                           # up to out, max_minutes, logger, workers, threads, device)
+logger:
+  project: stprune-zoo
 
 hydra:
   run:

@@ -183,6 +183,7 @@ def test_failed_and_never_started_runs_are_missing(sweep):
     rows = collect.csv_rows(col)
     failed = [r for r in rows if r["method"] == "sparsevlm" and r["ratio"] == 0.9]
     assert [r["value"] for r in failed] == [""] * 5 and failed[0]["status"] == "failed"
+    assert {r["run_dir"] for r in failed} == {"sparsevlm_r0.9"}  # relative to the sweep folder, not this machine's path
 
 
 def test_resumed_after_failure_and_empty_summary(tmp_path):

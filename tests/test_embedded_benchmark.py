@@ -18,9 +18,8 @@ def test_the_runs_are_unpruned_then_every_pruner_at_every_ratio_into_named_folde
     for name, command in runs:
         pruner, ratio = name.rsplit("_r", 1)
         assert f"pruner={pruner}" in command and f"ratio={ratio}" in command  # hydra names the folder so
-        assert {"model.checkpoint=ckpt", "dataset.count=7", f"out_dir={tmp_path}"} <= set(command)
-        assert ("pruner.layers=[0,1]" in command) == (pruner in ("sparsevlm", "pdrop"))
-        assert ("pruner.renumber=false" in command) == (pruner in ("sparsevlm", "pdrop"))
+        assert {"+experiment=embedded_table1", "model.checkpoint=ckpt", "dataset.count=7"} <= set(command)
+        assert f"out_dir={tmp_path}" in command
     steps = dict(summaries(args))
     assert list(steps) == ["table", "failures", "coverage", "efficiency", "figures"]
     assert steps["table"][-2:] == ["--paired", "random"]
@@ -30,6 +29,22 @@ def test_the_runs_are_unpruned_then_every_pruner_at_every_ratio_into_named_folde
         "pruners=[none,ours,sparsevlm,divprune,vispruner,fastv,visionzip,tome,pdrop,random,ours_diversity_only,"
         "ours_semantics_only,ours_merge]" in steps["efficiency"]
     )
+    assert {"pruner_args.sparsevlm.layers=[0,1]", "+pruner_args.pdrop.renumber=false"} <= set(steps["efficiency"])
+
+
+def test_the_experiment_gives_the_in_llm_pruners_the_zoo_agents_layers():
+    from hydra import compose, initialize_config_dir
+
+    from eval.paths import ROOT
+
+    upstream = {"sparsevlm": [2, 6, 15], "pdrop": [7, 15, 23]}
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        for pruner, layers in upstream.items():
+            cfg = compose("config", overrides=["+experiment=embedded_table1", f"pruner={pruner}"])
+            assert (list(cfg.pruner.layers), cfg.pruner.renumber, cfg.logger.name) == ([0, 1], False, "none")
+            assert (cfg.model.checkpoint, cfg.dataset.name) == ("zoo/streamvln_zoo_miniworld", "miniworld_goal")
+            plain = compose("config", overrides=[f"pruner={pruner}"])
+            assert (list(plain.pruner.layers), plain.pruner.renumber) == (layers, True)
 
 
 @pytest.mark.parametrize(

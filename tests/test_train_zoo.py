@@ -30,7 +30,7 @@ def test_fitting_two_calls_makes_the_agent_execute_them():
     ro = Rollout("go to the red box and stop.", frames, [(0, [1, 1, 2, 3]), (4, [3, 3, 1, 0])])
     m = StreamVLN.from_preset("zoo_miniworld", seed=1)
     before = batch_loss(m, [(ro, 0, [1, 1, 2, 3]), (ro, 4, [3, 3, 1, 0])]).item()
-    cfg = OmegaConf.create({"batch_size": 2, "lr": 3e-3, "weight_decay": 0.0})
+    cfg = _plain({"batch_size": 2, "lr": 3e-3, "weight_decay": 0.0})
     assert fit(m, [ro], 60, cfg, np.random.default_rng(0), lambda row: None, deadline=float("inf")) == 60
     after = batch_loss(m, [(ro, 0, [1, 1, 2, 3]), (ro, 4, [3, 3, 1, 0])]).item()
     assert after < 0.05 * before
@@ -49,7 +49,7 @@ def test_an_averaged_model_takes_in_the_weights_after_every_update():
     frames = rng.integers(0, 256, (5, 112, 112, 3), dtype=np.uint8)
     ro = Rollout("go to the red box and stop.", frames, [(0, [1, 1, 2, 3]), (4, [0])])
     m = StreamVLN.from_preset("zoo_miniworld", seed=1)
-    cfg = OmegaConf.create({"batch_size": 2, "lr": 3e-3, "weight_decay": 0.0})
+    cfg = _plain({"batch_size": 2, "lr": 3e-3, "weight_decay": 0.0})
     ema, optim = averaged(m, 0.75), optimiser(m, cfg, 2)
     snapshots = []
     for _ in range(2):
@@ -209,8 +209,8 @@ def test_pruned_views_keep_the_budget_and_the_goal():
     change = np.zeros((10, 64))
     change[:, [5, 40]] = 3.0
     ro = Rollout("go to the red box and stop.", np.zeros((10, 8, 8, 3), np.uint8), [], change)
-    never = OmegaConf.create({"prune_fraction": 0.0, "prune_ratios": [0.9]})
-    always = OmegaConf.create({"prune_fraction": 1.0, "prune_ratios": [0.9]})
+    never = _plain({"prune_fraction": 0.0, "prune_ratios": [0.9]})
+    always = _plain({"prune_fraction": 1.0, "prune_ratios": [0.9]})
     assert pruned_view(ro, 8, 4, 64, 4, never, rng) is None
     assert pruned_view(Rollout("x", ro.frames, []), 8, 4, 64, 4, always, rng) is None  # no goal record
     view = pruned_view(ro, 8, 4, 64, 4, always, rng)  # memory frames 0, 2, 4, 6 and the current one
@@ -226,7 +226,7 @@ def test_a_pruned_training_view_scores_what_the_pruned_agent_computes():
     frames = rng.integers(0, 256, (5, 112, 112, 3), dtype=np.uint8)
     change = rng.random((5, 64)) + 0.1  # every patch "changes": the view and the oracle rank alike
     ro = Rollout("go to the red box and stop.", frames, [], change)
-    cfg = OmegaConf.create({"prune_fraction": 1.0, "prune_ratios": [0.9]})
+    cfg = _plain({"prune_fraction": 1.0, "prune_ratios": [0.9]})
     m = StreamVLN.from_preset("zoo_miniworld", seed=4)
     view = pruned_view(ro, 4, m.window_size, 64, m.num_history, cfg, rng)
     oracle = OraclePruner(list(change), ratio=0.9)
@@ -414,10 +414,18 @@ def test_stop_weight_weighs_the_tokens_of_chunks_that_end_in_stop():
         batch_loss(m, items, stop_weight=0.0)
 
 
+def _plain(settings: dict):
+    """conf/train_zoo.yaml with `settings` over it and without its speed-ups and pruned views: updates in one
+    process, one padded LM pass with the last layer everywhere, whole frames."""
+    plain = {"update_procs": 1, "lm_split": float("inf"), "lm_last_layer": "all", "prune_fraction": 0.0}
+    return OmegaConf.merge(_recipe_file(), {**plain, "rollout_views": 0.0}, settings)
+
+
 def _recipe_file():
     """conf/train_zoo.yaml without Hydra's keys, which Hydra takes out of the config it composes."""
     cfg = OmegaConf.load("conf/train_zoo.yaml")
     del cfg["hydra"], cfg["defaults"]
+    cfg.logger = OmegaConf.merge(OmegaConf.load("conf/logger/wandb.yaml"), cfg.logger)
     return cfg
 
 
@@ -440,7 +448,7 @@ def _short_run_config(**settings):
             "threads": 1,
             "workers": 1,
             "update_procs": 1,
-            "tracker": "none",
+            "logger": {"name": "none"},
             **settings,
         }
     )
@@ -509,7 +517,7 @@ def test_rollouts_and_checks_in_worker_processes_equal_those_in_process():
 
     env, _ = _goal_env()
     episodes = load_miniworld("train", 3, "goal")
-    cfg = OmegaConf.create({"max_steps": 8, "chunk": 4, "teacher_stop": 0.5, "prune_fraction": 0.5})
+    cfg = _plain({"max_steps": 8, "chunk": 4, "teacher_stop": 0.5, "prune_fraction": 0.5})
     env.max_steps = 8
     model = StreamVLN.from_preset("zoo_miniworld", seed=0)
     tasks = [("rollout", e, 0.5, rollout_seed(0, 0, 1, i), True, model.grid) for i, e in enumerate(episodes)]
@@ -532,9 +540,9 @@ def test_a_rollout_on_views_acts_on_the_goal_patches_and_restores_the_pruner():
     keys = {"max_steps": 1, "chunk": 4, "teacher_stop": 0.5, "prune_fraction": 0.0, "prune_ratios": [0.9]}
     model = StreamVLN.from_preset("zoo_miniworld", seed=0)
     unpruned = model.pruner
-    plain = rollout(env, episode, model, 0.5, np.random.default_rng(0), OmegaConf.create(keys), True)
+    plain = rollout(env, episode, model, 0.5, np.random.default_rng(0), _plain(keys), True)
     assert plain.view is None and plain.goal_change is None
-    cfg = OmegaConf.create({**keys, "rollout_views": 1.0})
+    cfg = _plain({**keys, "rollout_views": 1.0})
     ro = rollout(env, episode, model, 0.5, np.random.default_rng(0), cfg, True)
     assert ro.view == 0.9 and model.pruner is unpruned and "visual_tokens" not in vars(model)
     goal = set(np.flatnonzero(ro.goal_change[0]).tolist())
@@ -549,10 +557,10 @@ def test_dagger_rollouts_stop_within_dagger_stop_and_expert_rollouts_within_teac
     env, _ = _goal_env()
     episode = load_miniworld("train", 1, "goal")[0]
     keys = {"max_steps": 80, "chunk": 4, "teacher_stop": 0.25, "prune_fraction": 0.0}
-    expert = rollout(env, episode, None, 1.0, np.random.default_rng(0), OmegaConf.create(keys), True)
+    expert = rollout(env, episode, None, 1.0, np.random.default_rng(0), _plain(keys), True)
     expert_end = env.geodesic(env.position)
     model = StreamVLN.from_preset("zoo_miniworld", seed=0)
-    cfg = OmegaConf.create({**keys, "dagger_stop": 0.75})
+    cfg = _plain({**keys, "dagger_stop": 0.75})
     dagger = rollout(env, episode, model, 1.0, np.random.default_rng(0), cfg, True)  # beta 1: the teacher drives
     dagger_end = env.geodesic(env.position)
     n = len(dagger.calls)

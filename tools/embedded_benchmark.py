@@ -5,7 +5,8 @@ ratio, on held-out MiniWorld goal episodes), how each run fails, the efficiency 
     python tools/embedded_benchmark.py --checkpoint outputs/zoo --runs outputs/t1 --out outputs/t1/results
     python tools/embedded_benchmark.py --dry-run        # print the commands
 
-The evaluation runs (`eval/run.py`, one folder `<pruner>_r<ratio>` each under `--runs`) go `--jobs` at a time,
+The recipe is `conf/experiment/embedded_table1.yaml` (the zoo agent's settings, the methods and ratios of its
+sweep). The evaluation runs (`eval/run.py`, one folder `<pruner>_r<ratio>` each under `--runs`) go `--jobs` at a time,
 one thread each; a rerun resumes the unfinished runs (`eval/run.py` resumes its folder; a finished one ends at
 once), so an interrupted benchmark loses at most its runs' last episodes. Then `tools/collect.py` (with
 each method's paired differences to `random`, when it runs), `tools/failures.py`, `tools/goal_coverage.py`,
@@ -23,49 +24,42 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from hydra import compose, initialize_config_dir
+
 from eval.paths import ROOT
 
-PRUNERS = (
-    "ours",
-    "sparsevlm",
-    "divprune",
-    "vispruner",
-    "fastv",
-    "visionzip",
-    "tome",
-    "pdrop",
-    "random",
-    "ours_diversity_only",
-    "ours_semantics_only",
-    "ours_merge",
-)
-RATIOS = (0.7, 0.8, 0.9)
+EXPERIMENT = "embedded_table1"
+
+
+def recipe() -> tuple[list[str], list[float], dict]:
+    """The methods, ratios and in-LLM pruners' settings of `conf/experiment/embedded_table1.yaml`."""
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=[f"+experiment={EXPERIMENT}"], return_hydra_config=True)
+    params = cfg.hydra.sweeper.params
+    return params.pruner.split(","), [float(r) for r in str(params.ratio).split(",")], dict(cfg.in_llm)
 
 
 def evaluations(args) -> list[tuple[str, list[str]]]:
     """(run name, command) of every evaluation run: unpruned first, then each pruner at each ratio."""
-    base = [sys.executable, "eval/run.py", f"model.checkpoint={args.checkpoint}", "dataset=miniworld_goal"]
-    base += [f"dataset.count={args.episodes}", "logger=none", f"out_dir={args.runs}"]
-    layers = {"sparsevlm": args.sparsevlm_layers, "pdrop": args.pdrop_layers}  # the in-LLM pruners' stages
+    base = [sys.executable, "eval/run.py", f"+experiment={EXPERIMENT}", f"model.checkpoint={args.checkpoint}"]
+    base += [f"dataset.count={args.episodes}", f"out_dir={args.runs}"]
     runs = [("none_r0", [*base, "pruner=none", "ratio=0"])]
     for pruner in args.pruners:
-        extra = [f"pruner.layers={layers[pruner]}", "pruner.renumber=false"] if pruner in layers else []
-        runs += [(f"{pruner}_r{r}", [*base, f"pruner={pruner}", f"ratio={r}", *extra]) for r in args.ratios]
+        runs += [(f"{pruner}_r{r}", [*base, f"pruner={pruner}", f"ratio={r}"]) for r in args.ratios]
     return runs
 
 
 def summaries(args) -> list[tuple[str, list[str]]]:
     """(step name, command) of the steps after the evaluation runs."""
     py, runs, out = sys.executable, str(args.runs), str(args.out)
+    layers, renumber = "[" + ",".join(map(str, args.in_llm["layers"])) + "]", str(args.in_llm["renumber"]).lower()
     efficiency = [
         py,
         "profiling/run.py",
         f"model.checkpoint={args.checkpoint}",
         f"pruners=[{','.join(['none', *args.pruners])}]",
-        f"pruner_args.sparsevlm.layers={args.sparsevlm_layers}",
-        "+pruner_args.sparsevlm.renumber=false",
-        f"pruner_args.pdrop.layers={args.pdrop_layers}",
-        "+pruner_args.pdrop.renumber=false",
+        *(f"pruner_args.{p}.layers={layers}" for p in ("sparsevlm", "pdrop")),  # the experiment's in-LLM stages
+        *(f"+pruner_args.{p}.renumber={renumber}" for p in ("sparsevlm", "pdrop")),
         "repeats=20",
         "warmup=2",
         f"out_dir={out}",
@@ -94,18 +88,18 @@ def run(name: str, command: list[str], log: Path, env: dict) -> int:
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    pruners, ratios, in_llm = recipe()
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", default="zoo/streamvln_zoo_miniworld", help="StreamVLN checkpoint folder")
     parser.add_argument("--runs", type=Path, default=ROOT / "outputs/embedded", help="folder of the run folders")
     parser.add_argument("--out", type=Path, default=ROOT / "results/embedded", help="folder of tables and figures")
     parser.add_argument("--episodes", type=int, default=300, help="held-out goal episodes per run (>= 1)")
     parser.add_argument("--jobs", type=int, default=2, help="evaluation runs at a time, one thread each (>= 1)")
-    parser.add_argument("--pruners", nargs="+", default=list(PRUNERS), help="registry names (conf/pruner)")
-    parser.add_argument("--ratios", nargs="+", type=float, default=list(RATIOS), help="pruning ratios in [0, 1)")
-    parser.add_argument("--sparsevlm-layers", default="[0,1]", help="SparseVLM's layers for this LM (3 layers)")
-    parser.add_argument("--pdrop-layers", default="[0,1]", help="PDrop's layers for this LM (3 layers)")
+    parser.add_argument("--pruners", nargs="+", default=pruners, help="registry names (default: the experiment's)")
+    parser.add_argument("--ratios", nargs="+", type=float, default=ratios, help="pruning ratios in [0, 1)")
     parser.add_argument("--dry-run", action="store_true", help="print the commands and stop")
     args = parser.parse_args(argv)
+    args.in_llm = in_llm
     for key in ("episodes", "jobs"):
         if getattr(args, key) < 1:
             parser.error(f"--{key} must be >= 1, got {getattr(args, key)}")

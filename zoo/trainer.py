@@ -27,6 +27,7 @@ import contextlib
 import copy
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,15 +79,15 @@ def rollout(env, episode, model: StreamVLN | None, beta: float, rng, cfg, search
     wider than the expert rollouts' labels STOP in every state of the agent's that is already well
     inside the success radius, instead of a last step towards a goal point it cannot see."""
     obs = env.reset(episode)
-    dagger_stop = None if model is None else cfg.get("dagger_stop")  # DAgger: STOP wherever within it
+    dagger_stop = None if model is None else cfg.dagger_stop  # DAgger: STOP wherever within it
     stop = float(cfg.teacher_stop if dagger_stop is None else dagger_stop)
-    teacher = Teacher(env, search, stop, str(cfg.get("teacher_approach", "field")))
+    teacher = Teacher(env, search, stop, str(cfg.teacher_approach))
     frames, calls = [obs], []
-    share = float(cfg.get("rollout_views", 0))
+    share = float(cfg.rollout_views)
     view = (
         float(rng.choice(list(cfg.prune_ratios))) if model is not None and share > 0 and rng.random() < share else None
     )
-    without = GoalRemoved(env) if float(cfg.get("prune_fraction", 0)) > 0 or view is not None else None
+    without = GoalRemoved(env) if float(cfg.prune_fraction) > 0 or view is not None else None
     changes = [patch_change(obs, without(), grid)] if without else None
     oracle = None if view is None else OraclePruner(changes, ratio=view, seed=int(rng.integers(2**31)))
     if model is not None:
@@ -132,7 +133,7 @@ def pruned_view(ro: Rollout, t: int, window: int, n: int, history: int, cfg, rng
     """With probability `cfg.prune_fraction` (rollouts with `goal_change` only), the kept patches of
     each frame of the call at step `t` (memory frames, then the current one) at a ratio drawn from
     `cfg.prune_ratios`: the goal object's patches, then others at random (`goal_first`); else None."""
-    if ro.goal_change is None or rng.random() >= float(cfg.get("prune_fraction", 0)):
+    if ro.goal_change is None or rng.random() >= float(cfg.prune_fraction):
         return None
     k = keep_count(n, float(rng.choice(list(cfg.prune_ratios))))
     frames = [*memory_frames(t, history, window), t]
@@ -392,7 +393,7 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
         return 0
     items = [(ro, t, chunk) for ro in data for t, chunk in ro.calls]
     opt, sched = optim or optimiser(model, cfg, steps)
-    procs = int(cfg.get("update_procs", 1))
+    procs = int(cfg.update_procs)
     model.train()
     order, done = [], 0
     with contextlib.ExitStack() as stack:
@@ -417,12 +418,12 @@ def fit(model, data: list[Rollout], steps: int, cfg, rng, log, deadline: float, 
                 model,
                 batch,
                 views,
-                float(cfg.get("stop_weight", 1.0)),
-                float(cfg.get("lm_split", math.inf)),
-                str(cfg.get("lm_last_layer", "all")),
+                float(cfg.stop_weight),
+                float(cfg.lm_split),
+                str(cfg.lm_last_layer),
                 procs,
                 pool,
-                bool(cfg.get("memory_grad", True)),
+                bool(cfg.memory_grad),
             )
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
@@ -505,7 +506,7 @@ def averaged(model: StreamVLN, decay: float):
 
 PHASES = ("rollouts", "updates", "checks")  # `train.json`'s phase_minutes: collecting, training, held-out checks
 # the settings a resumed run may change
-RESUMABLE = ("resume", "out", "max_minutes", "tracker", "workers", "threads", "device")
+RESUMABLE = ("resume", "out", "max_minutes", "logger", "workers", "threads", "device")
 
 
 def resume_state(cfg: DictConfig, out: Path) -> dict:
@@ -570,7 +571,18 @@ def stage_config(cfg: DictConfig, stage) -> DictConfig:
 def overrides(cfg: DictConfig, key: str) -> dict:
     """The non-null entries of the config dict `key` (`vision`, `llm`, `model`: settings over the preset's;
     `env`: over `MiniWorldVLN`'s defaults)."""
-    return {k: v for k, v in OmegaConf.to_container(cfg.get(key) or OmegaConf.create({})).items() if v is not None}
+    return {k: v for k, v in OmegaConf.to_container(cfg[key] or OmegaConf.create({})).items() if v is not None}
+
+
+def worker_count(workers: int | str) -> int:
+    """`workers` as a number: an int >= 1 as given; `auto`: every core but two (the training process and its
+    GPU feed), at least one."""
+    if workers == "auto":
+        cores = os.cpu_count() or 1
+        return cores - 2 if cores > 3 else 1
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an int >= 1 or 'auto', got {workers!r}")
+    return workers
 
 
 def recipe_model(cfg: DictConfig, seed: int, vision: dict | None = None) -> StreamVLN:
@@ -591,15 +603,15 @@ def train(cfg: DictConfig, out: Path) -> dict:
     rng = np.random.default_rng(cfg.seed)
     start = time.time()
     deadline = start + 60 * float(cfg.max_minutes)  # this process's budget (a resumed run gets its own)
-    device = str(cfg.get("device", "cpu"))
-    procs = cfg.get("update_procs", 1)
+    device = str(cfg.device)
+    procs = cfg.update_procs
     if isinstance(procs, bool) or not isinstance(procs, int) or procs < 1:
         raise ValueError(f"update_procs must be an int >= 1, got {procs!r}")
     if procs > 1 and device != "cpu":
         raise ValueError(f"update_procs > 1 shares updates out to CPU processes; got device={device!r} (use 1)")
 
     backend = overrides(cfg, "model")
-    if cfg.get("init"):  # fine-tune a checkpoint, with the preset's backend settings
+    if cfg.init:  # fine-tune a checkpoint, with the preset's backend settings
         model = StreamVLN.from_pretrained(
             str(cfg.init), dtype="float32", **{**PRESETS[cfg.preset].get("model", {}), **backend}
         )
@@ -608,14 +620,14 @@ def train(cfg: DictConfig, out: Path) -> dict:
     model.to(device)
     size = model.vision.config.image_size
     stage_cfgs = [stage_config(cfg, stage) for stage in cfg.stages]  # checked before any work
-    decay = float(cfg.get("ema", 0.0))
+    decay = float(cfg.ema)
     if not 0.0 <= decay < 1.0:
         raise ValueError(f"ema must be in [0, 1) (0: off), got {decay}")
-    if cfg.get("lm_last_layer", "all") not in LAST_LAYER:
+    if cfg.lm_last_layer not in LAST_LAYER:
         raise ValueError(f"lm_last_layer must be one of {LAST_LAYER}, got {cfg.lm_last_layer!r}")
-    if not isinstance(cfg.get("memory_grad", True), bool):
+    if not isinstance(cfg.memory_grad, bool):
         raise ValueError(f"memory_grad must be true or false, got {cfg.memory_grad!r}")
-    state = resume_state(cfg, out) if cfg.get("resume", False) else None
+    state = resume_state(cfg, out) if cfg.resume else None
     logger, step = _logger(cfg, out), [0]
     kept_state: dict = {}  # the weights last saved: a later stage starts from them
     replayed: list[Rollout] = []  # the earlier stages' rollouts, which later stages train on too (`replay`)
@@ -650,7 +662,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
         round's, or the best held-out SR's so far, ties to the later round); save what resuming needs
         (with the trained model, its average `ema` and optimiser `optim`)."""
         srs = [r["success"] for r in rounds]
-        save = cfg.get("keep", "last") == "last" or srs[-1] >= max(srs)
+        save = cfg.keep == "last" or srs[-1] >= max(srs)
         weights = {k: v.detach().clone() for k, v in policy.state_dict().items()}  # never changed in place
         if save:
             policy.save_pretrained(out)
@@ -700,7 +712,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
                 done = None
             else:
                 done = math.inf if index < state["stage"] else state["round"]
-            if done == math.inf and not cfg.get("replay", False):
+            if done == math.inf and not cfg.replay:
                 continue  # its rollouts are not needed again
             env = MiniWorldVLN(
                 image_size=size,
@@ -708,7 +720,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
                 max_steps=int(scfg.max_steps),
                 **overrides(cfg, "env"),
             )
-            workers = Workers(int(cfg.get("workers", 1)), env, scfg, int(cfg.threads))
+            workers = Workers(worker_count(cfg.workers), env, scfg, int(cfg.threads))
             episodes = load_miniworld("train", int(stage.episodes), stage.style)
             search = stage.style == "goal"
             with timed("rollouts"):
@@ -736,7 +748,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
             policy = model if ema is None else ema.module  # what acts, is checked and is saved
             # one schedule for the stage; a stage without updates only collects its rollouts (for `replay`)
             optim = optimiser(model, cfg, bc_steps + sum(rounds_steps)) if bc_steps + sum(rounds_steps) else None
-            skip = int(cfg.get("eval_skip", 0))  # held-out episodes kept apart for the reported evaluations
+            skip = int(cfg.eval_skip)  # held-out episodes kept apart for the reported evaluations
             held_out = load_miniworld("val_unseen", skip + int(cfg.eval_episodes), stage.style)[skip:]
             if done is None:
                 trail[index] = {"policies": [], "picks": []}
@@ -775,7 +787,7 @@ def train(cfg: DictConfig, out: Path) -> dict:
                     rounds.append({**evaluate(policy, workers, held_out), "updates": ran})
                 checkpoint(index, stage.style, rounds, data, policy, ema, optim)
             model.load_state_dict(kept_state)  # `keep: best`: the next stage goes on from the kept round
-            if cfg.get("replay", False):
+            if cfg.replay:
                 replayed = data
         (out / "resume.pt").unlink(missing_ok=True)  # the run ended: nothing to resume
     finally:
@@ -785,10 +797,14 @@ def train(cfg: DictConfig, out: Path) -> dict:
 
 
 def _logger(cfg: DictConfig, out: Path):
-    if cfg.tracker != "wandb":
+    """A wandb run for `logger: wandb` (offline unless WANDB_MODE says otherwise), else None."""
+    if cfg.logger.name == "none":
         return None
+    if cfg.logger.name != "wandb":
+        raise KeyError(f"unknown logger {cfg.logger.name!r}; valid names: none, wandb")
     import os
 
     import wandb
 
-    return wandb.init(project="stprune-zoo", mode=os.environ.get("WANDB_MODE", "offline"), dir=str(out), name=out.name)
+    mode = os.environ.get("WANDB_MODE", cfg.logger.mode)
+    return wandb.init(project=cfg.logger.project, mode=mode, dir=str(out), name=out.name)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -102,6 +103,7 @@ class Run:
 class Collection:
     runs: list[Run]  # one per (dataset, method, column group); missing ones included
     warnings: list[str]
+    root: Path = Path()  # the folder that holds every run folder
 
 
 def group_label(group: tuple) -> str:
@@ -289,7 +291,8 @@ def collect(paths: list[str | Path]) -> Collection:
                 chosen[(dataset, method, run.group)] = run
     runs = sorted(chosen.values(), key=lambda r: (r.dataset, method_order(r.method), _group_order(r.group)))
     warnings += episode_set_warnings(runs)
-    return Collection(runs, warnings)
+    root = Path(os.path.commonpath([str(f.parent) for f in folders]))
+    return Collection(runs, warnings, root.resolve())
 
 
 def episode_set_warnings(runs: list[Run]) -> list[str]:
@@ -459,7 +462,8 @@ def to_latex(tables: list[Table], stderr: bool = False) -> str:
 
 
 def csv_rows(collection: Collection) -> list[dict]:
-    """Long format: one row per run and metric; missing runs with an empty value."""
+    """Long format: one row per run and metric; missing runs with an empty value; `run_dir` relative to the
+    folder that holds all the runs."""
     rows = []
     for r in collection.runs:
         for name, key in METRICS.items():
@@ -479,7 +483,7 @@ def csv_rows(collection: Collection) -> list[dict]:
                     "expected_episodes": r.expected if r.expected is not None else "",
                     "git_commit": r.info.get("git_commit", ""),
                     "device": r.info.get("device", ""),
-                    "run_dir": str(r.folder),
+                    "run_dir": os.path.relpath(r.folder, collection.root),
                 }
             )
     return rows
