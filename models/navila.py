@@ -28,6 +28,7 @@ from transformers import DynamicCache, LlamaConfig, LlamaForCausalLM, PreTrained
 
 from pruners import LLMPruner, Pruner, TokenBatch, build_pruner
 
+from .base import Backend, CallRecord, register_backend
 from .checkpoints import (
     dtype_of,
     fill_unused_norms,
@@ -38,7 +39,6 @@ from .checkpoints import (
     seeded,
     write_safetensors,
 )
-from .base import Backend, CallRecord, register_backend
 from .frames import FrameCache
 from .llm import LayerwiseLM
 from .tokenizer import build_tiny_tokenizer

@@ -30,8 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld
 from eval.loop import model_settings
 from eval.paths import ROOT, project_path
-from models import backend_class
-from models import CallRecord
+from models import CallRecord, backend_class
 from models.checkpoints import dtype_of
 from models.streamvln import history_indices
 from profiling.flops import memory_frames, step_flops

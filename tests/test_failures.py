@@ -48,8 +48,8 @@ def test_other_object_needs_another_object_nearer_than_the_goal():
 
 @pytest.mark.parametrize("actions", [[1, 2, 1, 1, 3, 1, 0, 1, 1], [1, 1, 2] * 10, [], [0, 1]])
 def test_replay_moves_as_step_does_up_to_stop_and_the_step_limit(actions):
-    from eval.envs.kinematic import KinematicEnv
     from eval.datasets import load_dataset
+    from eval.envs.kinematic import KinematicEnv
     from tests.test_run import config
 
     episode = load_dataset(config().dataset)[0]
