@@ -27,7 +27,18 @@ from eval.metrics import aggregate, episode_metrics
 from eval.paths import ROOT, project_path
 from eval.records import RunLog
 from models import backend_class
-from pruners import build_pruner
+from pruners import build_pruner, list_pruners
+
+
+def pruner_settings(name: str) -> dict:
+    """The settings of `conf/pruner/<name>.yaml` without its name, resolved as in a run without an experiment
+    (the in-LLM pruners' upstream layers)."""
+    path = ROOT / "conf" / "pruner" / f"{name}.yaml"
+    if not path.exists():
+        raise FileNotFoundError(f"no pruner config {path}; valid pruners: {', '.join(list_pruners())}")
+    settings = OmegaConf.to_container(OmegaConf.create({"pruner": OmegaConf.load(path)}), resolve=True)["pruner"]
+    settings.pop("name", None)
+    return settings
 
 
 def model_settings(model_cfg: DictConfig) -> dict:

@@ -28,7 +28,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld
-from eval.loop import model_settings
+from eval.loop import model_settings, pruner_settings
 from eval.paths import ROOT, project_path
 from models import CallRecord, backend_class
 from models.checkpoints import dtype_of
@@ -131,10 +131,8 @@ def efficiency(cfg: DictConfig) -> list[dict]:
     instruction, frames = record_frames(cfg.steps, 224, cfg.frames)
     extra = OmegaConf.to_container(cfg.pruner_args, resolve=True)
     pruners = {}
-    for p in cfg.pruners:  # conf/pruner/<name>.yaml settings, as eval/run.py uses them
-        params = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "pruner" / f"{p}.yaml"))
-        params.pop("name")
-        pruners[p] = build_pruner(p, ratio=cfg.ratio, seed=cfg.seed, **{**params, **extra.get(p, {})})
+    for p in cfg.pruners:  # conf/pruner/<name>.yaml settings, under this model's pruner_args
+        pruners[p] = build_pruner(p, ratio=cfg.ratio, seed=cfg.seed, **{**pruner_settings(p), **extra.get(p, {})})
     history = encode_history(model, instruction, frames)
     times = {p: {"step": [], "prefill": [], "decode": []} for p in pruners}
     info = {}

@@ -1,5 +1,6 @@
 """The embedded-benchmark throughput script: same steps for every method, parts add up, table values."""
 
+import pytest
 from rendering import skip_unless_miniworld_renders
 
 from profiling.bench_eval import table
@@ -11,6 +12,7 @@ def test_table_reports_throughput_and_shares():
     assert row == "| none | 0.50 | 10.0 | 100.0 | 25 % | 12 % | 0 % | 50 % | 12 % |"
 
 
+@pytest.mark.slow
 def test_every_method_runs_the_same_steps_and_parts_fit_in_the_total():
     from profiling.bench_eval import run
 

@@ -14,6 +14,7 @@ def test_table_gives_each_settings_ratio_to_one_pass():
     ]
 
 
+@pytest.mark.slow
 def test_every_setting_trains_on_the_same_batches_to_the_same_loss():
     from profiling.bench_train import run
 

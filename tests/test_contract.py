@@ -6,6 +6,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
+from eval.loop import pruner_settings
 from pruners import (
     LLMPruner,
     Selection,
@@ -35,8 +36,7 @@ def make_batch(gen, b=2, t=3, n=49, d=16, dtype=torch.float64):
 
 
 def from_conf(name, **overrides):
-    cfg = OmegaConf.to_container(OmegaConf.load(CONF / f"{name}.yaml"))
-    return build_pruner(cfg.pop("name"), **{**cfg, **overrides})
+    return build_pruner(name, **{**pruner_settings(name), **overrides})
 
 
 def test_registry_matches_config_files():

@@ -71,6 +71,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
 def test_a_killed_parent_takes_its_spawned_workers_with_it(tmp_path):
     script = tmp_path / "pool.py"

@@ -23,6 +23,7 @@ def run(backend, name, kwargs, dtype, device="cpu"):
     return actions, model.last_logits.float().cpu()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["streamvln", "navila"])
 @pytest.mark.parametrize("name, kwargs", PRUNERS)
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])

@@ -81,6 +81,7 @@ class Scripted:
         return self.queue.pop(0) if self.queue else 0
 
 
+@pytest.mark.slow
 def test_replayed_and_recorded_final_positions_give_the_same_outcomes(tmp_path, capsys):
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
     from eval.loop import run_episode

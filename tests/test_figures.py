@@ -36,11 +36,17 @@ SPL = {("none", 0.9): 50.0, ("ours", 0.7): 48.0, ("ours", 0.8): 45.0, ("ours", 0
 SPL |= {("divprune", 0.7): 40.0, ("divprune", 0.9): 20.0}
 
 
+def inches(size, dpi):
+    """A figure's pixel size: its declared size in inches at `dpi` (the constrained layout never crops)."""
+    return round(size[0] * dpi), round(size[1] * dpi)
+
+
 def png_size(path):
     with Image.open(path) as img:
         return img.size
 
 
+@pytest.mark.slow
 def test_figure_a_and_b_sizes(tmp_path):
     table = write_table(tmp_path / "table1.csv", SPL)
     (tmp_path / "efficiency.csv").write_text("\n".join(EFFICIENCY) + "\n")
@@ -49,14 +55,14 @@ def test_figure_a_and_b_sizes(tmp_path):
     assert len(rows) == len(SPL) and figures.reference_value(rows) == 50.0
     a = figures.figure_a(rows, tmp_path / "out", dpi=40)
     assert [p.name for p in a] == ["fig1a_spl_vs_ratio.png", "fig1a_spl_vs_ratio.pdf"]
-    assert png_size(a[0]) == (264, 144) and a[1].stat().st_size > 0
+    assert png_size(a[0]) == inches(figures.FIGSIZE_A, 40) == (264, 144) and a[1].stat().st_size > 0
     eff = figures.read_efficiency(tmp_path / "efficiency.csv")
     assert eff["ours"] == {"fps": 5.0, "latency_ms": 200.0}
     b = figures.figure_b(rows, eff, tmp_path / "out", ratio=0.9, dpi=40)
-    assert png_size(b[0]) == (200, 144) and b[1].name == "fig1b_fps_vs_spl.pdf"
+    assert png_size(b[0]) == inches(figures.FIGSIZE, 40) and b[1].name == "fig1b_fps_vs_spl.pdf"
     run_script("figures", [str(table), "--efficiency", str(tmp_path / "efficiency.csv"), "--dpi", "30"])
-    assert png_size(tmp_path / "fig1a_spl_vs_ratio.png") == (198, 108)
-    assert png_size(tmp_path / "fig1b_fps_vs_spl.png") == (150, 108)
+    assert png_size(tmp_path / "fig1a_spl_vs_ratio.png") == inches(figures.FIGSIZE_A, 30)
+    assert png_size(tmp_path / "fig1b_fps_vs_spl.png") == inches(figures.FIGSIZE, 30)
 
 
 def test_bubble_labels_go_where_they_overlap_no_bubble_and_no_other_label():
@@ -159,7 +165,7 @@ def test_token_figure_from_synthetic_frames(model, tmp_path):
         assert masks[name][-1].sum() == 72 and masks[name][:-1].sum() == 3 * 72  # pooled history budget
     assert model.last_call is None  # the selection ran without an LLM call
     out = vt.draw(model, history, masks, tmp_path / "tokens.png", title="Walk to the red box.", dpi=20)
-    assert png_size(out) == (4 * 40, 3 * 40 + 10)
+    assert png_size(out) == inches((4 * vt.CELL_INCHES, 3 * vt.CELL_INCHES + 0.5), 20)  # 4 frames x 3 pruners, a title
     with pytest.raises(ValueError, match="'sparsevlm' prunes inside the LLM.*vision-side pruners: divprune"):
         vt.make_pruner("sparsevlm", 0.9)
     with pytest.raises(FileNotFoundError, match="no pruner config .*conf/pruner/nope.yaml; valid pruners: divprune"):

@@ -70,6 +70,7 @@ def test_fvcore_agrees_with_flop_counter_and_misses_no_matmul():
     assert count_flops(lambda: llm_prefill(m.llm, 50, "cpu")) < total  # real CPU tensors hide SDPA
 
 
+@pytest.mark.slow
 def test_full_preset_on_meta_device():
     f = step_flops("streamvln", "full", visual_tokens=9 * 196, text_tokens=64)
     assert 5e11 < f["vision"] < 8e11  # SigLIP-so400m, 26 layers, 729 tokens

@@ -56,6 +56,7 @@ def test_geodesic_is_at_least_euclidean():
     assert np.isfinite(d) and d >= np.hypot(gx - sx, gz - sz) - 0.2
 
 
+@pytest.mark.slow
 def test_expert_reaches_the_goal_in_miniworld():
     from eval.envs.miniworld import MiniWorldVLN
 
@@ -271,6 +272,7 @@ print(pyglet.gl.lib._debug_gl, hashlib.md5(np.stack(frames).tobytes()).hexdigest
 """
 
 
+@pytest.mark.slow
 def test_gl_error_checks_are_off_unless_asked_for_and_the_frames_stay_the_same():
     skip_unless_miniworld_renders()
     root = Path(__file__).resolve().parents[1]

@@ -78,6 +78,7 @@ def test_prompt_snapshot():
     assert ids.count(None) == 8 and ids[:2] == [m.tokenizer.bos_token_id] * 2  # NaVILA's double BOS
 
 
+@pytest.mark.slow
 def test_none_and_ratio_zero_bit_identical():
     base = build_backend("navila", seed=1, max_new_tokens=3)
     acts = run(base, 5)

@@ -24,6 +24,7 @@ def _profile(tmp_path, *overrides) -> list[dict]:
     return list(csv.DictReader(open(tmp_path / "efficiency.csv")))
 
 
+@pytest.mark.slow
 def test_efficiency_table_runs_and_writes_all_formats(tmp_path):
     rows = _profile(tmp_path, "pruners=[none,ours,fastv]")
     assert [r["method"] for r in rows] == ["none", "ours", "fastv"]
@@ -38,6 +39,7 @@ def test_efficiency_table_runs_and_writes_all_formats(tmp_path):
     assert (tmp_path / "efficiency.md").read_text().count("|") > 20 and (tmp_path / "efficiency.tex").is_file()
 
 
+@pytest.mark.slow
 def test_efficiency_table_of_a_checkpoint_uses_its_architecture(tmp_path):
     """`model.checkpoint=` profiles the trained weights (the shipped zoo agent: 12 x 12 patches, 1 memory
     frame), not the preset's random model (8 x 8 patches, 4 memory frames)."""

@@ -31,6 +31,7 @@ def config(*overrides):
         )
 
 
+@pytest.mark.slow
 def test_every_group_option_composes():
     for group in ("model", "pruner", "dataset", "env", "logger"):
         for option in sorted(p.stem for p in (ROOT / "conf" / group).glob("*.yaml")):
@@ -89,6 +90,7 @@ def test_run_writes_records_and_resumes(tmp_path):
     assert again["episodes"] == 4 and len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 4
 
 
+@pytest.mark.slow
 def test_sweep_isolates_a_failing_job(tmp_path):
     cmd = [
         sys.executable,
@@ -108,6 +110,7 @@ def test_sweep_isolates_a_failing_job(tmp_path):
     assert "ratio must be in [0, 1)" in (sweep / "ours_r1.0" / "failed.txt").read_text()
 
 
+@pytest.mark.slow
 def test_unknown_option_lists_the_valid_ones(tmp_path):
     cmd = [sys.executable, str(ROOT / "eval" / "run.py"), "pruner=nope", f"out_dir={tmp_path}"]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=300)

@@ -101,6 +101,7 @@ def test_health_names_model_pruner_ratio_device(server):
     )
 
 
+@pytest.mark.slow
 def test_miniworld_episode_through_server_equals_run_episode(server):
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
 
@@ -138,6 +139,7 @@ def run_alone(cfg, instruction, mode, stream) -> tuple[list[tuple], list[torch.T
     return out, lg
 
 
+@pytest.mark.slow
 def test_interleaved_and_concurrent_sessions_equal_each_alone(server):
     client, cfg, sessions = server
     a_frames, b_frames = frames(2, 4), frames(1, 10)

@@ -105,6 +105,7 @@ def test_tower_attention_matches_eager_attention():
     torch.testing.assert_close(att, siglip_attention_scores(ref.attentions[-1]))
 
 
+@pytest.mark.slow
 def test_ratio_zero_and_none_are_bit_identical_to_unpruned():
     base = tiny(seed=1)
     acts = run(base, 10)
@@ -170,6 +171,7 @@ def test_keep_positions_without_pruning_changes_nothing():
     assert torch.equal(a.last_logits, b.last_logits)
 
 
+@pytest.mark.slow
 def test_keep_positions_kv_cache_equals_recompute():
     make = dict(seed=3, keep_positions=True, pruner=build_pruner("divprune", ratio=0.8))
     a, b = tiny(**make), tiny(**make, kv_cache=False)
@@ -177,6 +179,7 @@ def test_keep_positions_kv_cache_equals_recompute():
     torch.testing.assert_close(a.last_logits, b.last_logits, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_kv_cache_equals_recompute():
     a, b = tiny(seed=3), tiny(seed=3, kv_cache=False)
     assert run(a, 12) == run(b, 12)

@@ -23,6 +23,7 @@ def test_target_tokens_parse_back_to_the_chunk():
         assert ids[-1] == m.end_id and parse_actions(m.tokenizer.decode(ids)) == chunk
 
 
+@pytest.mark.slow
 def test_fitting_two_calls_makes_the_agent_execute_them():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -260,6 +261,7 @@ def _calls_alone(last: list[int]):
     return m, items, alone, tokens
 
 
+@pytest.mark.slow
 def test_a_batch_scores_each_call_as_it_scores_alone():
     """Right padding without a mask: every call's loss in a batch equals its loss alone."""
     m, items, alone, tokens = _calls_alone([3, 1, 1, 1])
@@ -278,6 +280,7 @@ def test_lm_passes_group_similar_lengths_longest_first():
         groups(seqs, split=0.5)
 
 
+@pytest.mark.slow
 def test_a_batch_of_pruned_and_whole_calls_gives_each_calls_logits_in_item_order(monkeypatch):
     """Calls in several LM passes (whole frames and pruned views differ in length) come back item by
     item, each as it scores alone."""
@@ -294,6 +297,7 @@ def test_a_batch_of_pruned_and_whole_calls_gives_each_calls_logits_in_item_order
     assert targets.tolist() == torch.cat([a[1] for a in alone]).tolist()
 
 
+@pytest.mark.slow
 def test_the_last_layer_at_the_targets_gives_the_whole_passs_logits_and_gradients():
     """`lm_last_layer=targets` (calls with 3, 4 and 2 target tokens, whole and pruned, in two LM
     passes): the logits and every gradient of the loss as with the last layer over every position."""
@@ -330,6 +334,7 @@ def _gradients(m, items, views, **kwargs) -> tuple[float, dict]:
     return loss, {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
 
 
+@pytest.mark.slow
 def test_an_update_shared_out_gives_the_whole_batchs_loss_and_gradients():
     """`update_procs` 2 and 3 (shares of 2 + 1 and 1 + 1 + 1 calls with 3, 4 and 4 target tokens, one
     pruned; STOP tokens weighed 3): the loss and every gradient of the batch computed at once."""
@@ -353,6 +358,7 @@ def test_an_update_shared_out_gives_the_whole_batchs_loss_and_gradients():
         train_zoo.backward_batch(m, items, views, procs=0)
 
 
+@pytest.mark.slow
 def test_update_helpers_compute_their_shares_at_the_current_weights():
     """A helper process (one thread) starts from an older copy of the weights: it gets the current
     ones with every share, so its part of the gradient is the one computed here."""
@@ -466,6 +472,7 @@ def test_the_composed_trainer_config_logs_to_stdout_only_and_is_the_file_without
     assert task == OmegaConf.to_container(_recipe_file())  # what `_short_run_config` starts from
 
 
+@pytest.mark.slow
 def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
     from zoo.trainer import train
 
@@ -490,6 +497,7 @@ def test_a_short_run_rewrites_its_checkpoint_after_every_check(tmp_path):
     assert all(torch.equal(v, again.state_dict()[k]) for k, v in before.items())  # starts from the checkpoint
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("keep", ["best", "last"])
 def test_keep_best_saves_the_best_held_out_rounds_weights(tmp_path, monkeypatch, keep):
     import zoo.trainer as tz
@@ -511,6 +519,7 @@ def test_keep_best_saves_the_best_held_out_rounds_weights(tmp_path, monkeypatch,
         assert any(not torch.equal(v, saved[0][k]) for k, v in saved[1].items())
 
 
+@pytest.mark.slow
 def test_rollouts_and_checks_in_worker_processes_equal_those_in_process():
     from eval.envs.miniworld import load_miniworld
     from zoo.trainer import Workers, evaluate, rollout_seed
@@ -581,6 +590,7 @@ def test_stop_distances_must_lie_inside_the_success_radius():
     assert stage_config(OmegaConf.merge(cfg, {"dagger_stop": 1.5}), r2r).dagger_stop == 1.5
 
 
+@pytest.mark.slow
 def test_the_sanity_check_gives_the_same_means_in_worker_processes(tmp_path):
     from zoo.sanity import sanity
 
@@ -591,7 +601,9 @@ def test_the_sanity_check_gives_the_same_means_in_worker_processes(tmp_path):
         sanity(*args, modes=("full", "best"))
     alone = sanity(*args, modes=("blind", "oracle"))
     assert list(alone) == ["blind", "oracle"] and alone["blind"]["episodes"] == 3
-    assert alone["blind"]["stderr"]["success"] >= 0 and "gap_vs_random" not in alone["oracle"]
+    # 5 steps of 0.25 m cannot close a 3-6 m start to 1 m: every episode fails, so the mean and its error are 0
+    assert (alone["blind"]["success"], alone["blind"]["stderr"]["success"]) == (0.0, 0.0)
+    assert "gap_vs_random" not in alone["oracle"]
     assert sanity(*args, modes=("blind", "oracle"), workers=2) == alone
 
 
@@ -636,6 +648,7 @@ def test_the_paired_gap_is_the_mean_difference_with_its_own_error():
         paired_gap(a, b[:2])
 
 
+@pytest.mark.slow
 def test_goal_removed_takes_out_the_goal_landmark_even_when_another_object_is_nearer_the_goal_point():
     from eval.envs.miniworld import load_miniworld
     from zoo.oracle import GoalRemoved, goal_landmark
@@ -704,6 +717,7 @@ def test_a_stage_sets_its_own_training_sizes():
         stage_config(cfg, OmegaConf.create({"style": "goal", "episodes": 5, "dagger_rounds": -1}))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("replay", [False, True])
 def test_a_curriculum_goes_on_from_the_kept_round_with_each_stages_settings(tmp_path, monkeypatch, replay):
     """Goal episodes, then R2R-like ones at their own radius and step limit; with `keep: best` the
@@ -739,6 +753,7 @@ def test_a_curriculum_goes_on_from_the_kept_round_with_each_stages_settings(tmp_
     assert all(a is b for a, b in zip(stage2, goal_rollouts)) == replay
 
 
+@pytest.mark.slow
 def test_with_ema_the_averaged_weights_act_are_checked_and_saved(tmp_path, monkeypatch):
     import zoo.trainer as tz
 
@@ -772,6 +787,7 @@ def test_with_ema_the_averaged_weights_act_are_checked_and_saved(tmp_path, monke
         tz.train(_short_run_config(memory_grad="no"), tmp_path)
 
 
+@pytest.mark.slow
 def test_a_stage_without_updates_only_collects_rollouts_for_the_next(tmp_path, monkeypatch):
     """`bc_epochs: 0, dagger_rounds: 0`: the stage checks the model it was given and keeps it
     unchanged; with `replay` the next stage trains on that stage's expert rollouts too."""
@@ -801,6 +817,7 @@ def test_a_stage_without_updates_only_collects_rollouts_for_the_next(tmp_path, m
     assert any(not torch.equal(saved[k], v) for k, v in start.items())
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_resumes_from_its_last_check_to_the_same_weights(tmp_path, monkeypatch):
     """Killed during stage 2's first DAgger round, then `resume: true`: stage 1's rollouts (for `replay`)
     and stage 2's are collected again, and the run ends as the uninterrupted one did."""

@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import pytest
 from rendering import skip_unless_miniworld_renders
 
 from models.streamvln import StreamVLN
@@ -9,6 +10,7 @@ from models.streamvln import StreamVLN
 ZOO = Path(__file__).resolve().parents[1] / "zoo" / "streamvln_zoo_miniworld"
 
 
+@pytest.mark.slow
 def test_the_zoo_agent_loads_with_its_preset_shapes_and_reaches_recorded_goals():
     from eval.envs.miniworld import MiniWorldVLN, load_miniworld
     from eval.loop import run_episode

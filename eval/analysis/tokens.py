@@ -22,12 +22,11 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 import torch
-import yaml
 
 matplotlib.use("Agg")
 from matplotlib.figure import Figure
 
-from eval.paths import ROOT
+from eval.loop import pruner_settings
 from models.streamvln import StreamVLN, history_indices
 from pruners import LLMPruner, Selection, build_pruner, list_pruners
 
@@ -88,13 +87,8 @@ def overlay(frame: np.ndarray, mask: np.ndarray, grid: int, patch: int, dim: flo
 
 
 def make_pruner(name: str, ratio: float, seed: int = 0):
-    """A pruner with its `conf/pruner/<name>.yaml` settings, as `eval/run.py` builds it."""
-    conf = ROOT / "conf" / "pruner" / f"{name}.yaml"
-    if not conf.exists():
-        raise FileNotFoundError(f"no pruner config {conf}; valid pruners: {', '.join(list_pruners())}")
-    params = yaml.safe_load(conf.read_text()) or {}
-    params.pop("name", None)
-    pruner = build_pruner(name, ratio=ratio, seed=seed, **params)
+    """A pruner with its `conf/pruner/<name>.yaml` settings (`eval.loop.pruner_settings`)."""
+    pruner = build_pruner(name, ratio=ratio, seed=seed, **pruner_settings(name))
     if isinstance(pruner, LLMPruner):
         drawable = [p for p in list_pruners() if not isinstance(build_pruner(p), LLMPruner)]
         raise ValueError(
