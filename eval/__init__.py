@@ -1,1 +1,2 @@
-"""Evaluation: the Hydra app, environments, datasets and metrics. Added by the evaluation issue."""
+"""Evaluation: the experiment loop (`loop`, run by `eval/run.py`), environments (`envs`), datasets, metrics and
+run records, results analysis (`analysis`) and deployment (`serving`)."""

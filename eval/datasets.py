@@ -9,39 +9,17 @@ from __future__ import annotations
 
 import gzip
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
+from pruners.registry import Registry
+
+from .envs.miniworld import load_miniworld
+from .episode import Episode
 from .paths import ROOT
 
 VLNCE_HELP = "download the VLN-CE episodes (github.com/jacobkrantz/VLN-CE, 'Data') into data_root"
-
-
-@dataclass
-class Episode:
-    """One VLN-CE episode (positions in metres, habitat frame, y up)."""
-
-    episode_id: str
-    trajectory_id: str
-    scene_id: str
-    instruction: str
-    start_position: np.ndarray  # (3,)
-    start_rotation: np.ndarray  # (4,) quaternion x, y, z, w
-    goal: np.ndarray  # (3,)
-    reference_path: np.ndarray  # (R, 3) sparse waypoints
-    goal_radius: float = 3.0
-    language: str | None = None
-    geodesic_distance: float | None = None
-    gt_locations: np.ndarray | None = None  # (G, 3) dense reference (nDTW)
-    gt_actions: list[int] = field(default_factory=list)
-
-    @property
-    def dense_reference(self) -> np.ndarray:
-        """The nDTW reference: the `_gt` locations where present, else the sparse reference path."""
-        return self.gt_locations if self.gt_locations is not None else self.reference_path
 
 
 def read_json(path: str | Path) -> dict:
@@ -110,23 +88,10 @@ def rxr_files(data_root: str | Path, split: str, role: str = "guide") -> tuple[P
     return base / f"{split}_{role}.json.gz", base / f"{split}_{role}_gt.json.gz"
 
 
-DATASETS: dict[str, Callable[[dict], list[Episode]]] = {}
-
-
-def register_dataset(name: str):
-    """Function decorator: register `loader(cfg: dict) -> list[Episode]` under `name`."""
-
-    def wrap(fn: Callable[[dict], list[Episode]]) -> Callable[[dict], list[Episode]]:
-        if name in DATASETS:
-            raise ValueError(f"dataset loader {name!r} is already registered")
-        DATASETS[name] = fn
-        return fn
-
-    return wrap
-
-
-def list_datasets() -> list[str]:
-    return sorted(DATASETS)
+REGISTRY = Registry("dataset loader")
+DATASETS = REGISTRY.entries
+register_dataset = REGISTRY.register  # function decorator: `loader(cfg: dict) -> list[Episode]` under `name`
+list_datasets = REGISTRY.names
 
 
 def load_dataset(cfg) -> list[Episode]:
@@ -167,6 +132,4 @@ def vlnce_file(cfg: dict) -> list[Episode]:
 @register_dataset("miniworld")
 def miniworld(cfg: dict) -> list[Episode]:
     """Generated MiniWorld episodes: `count` of `split` in `style` (goal, r2r or rxr)."""
-    from .envs.miniworld import load_miniworld
-
     return load_miniworld(cfg["split"], int(cfg["count"]), cfg["style"])

@@ -1,4 +1,4 @@
-"""VLN-CE episode metrics (SR, SPL, OS, NE, nDTW, SDTW), as DESIGN.md specifies.
+"""VLN-CE episode metrics (SR, SPL, OS, NE, nDTW, SDTW), as VLN-CE and habitat-lab define them.
 
 Distances to the goal are euclidean unless the environment passes `distance_to_goal` (geodesic);
 path length is always euclidean. Success and oracle success use a strict `< success_distance`.

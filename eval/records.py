@@ -12,6 +12,24 @@ from pathlib import Path
 from .metrics import aggregate
 
 
+def read_jsonl(path: Path) -> tuple[list[dict], int | None]:
+    """The records of a JSON-lines file and, when its last line is truncated (an interrupted write), the byte
+    length of the complete lines before it (else None). Invalid JSON before the last line raises, naming the
+    file and the line."""
+    lines = path.read_bytes().split(b"\n")
+    records, good = [], 0
+    for i, line in enumerate(lines):
+        if line.strip():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                if any(x.strip() for x in lines[i + 1 :]):
+                    raise ValueError(f"{path}: line {i + 1} is not valid JSON (and is not the last line)")
+                return records, good
+        good += len(line) + 1
+    return records, None
+
+
 class RunLog:
     def __init__(self, folder: str | Path, name: str = "episodes.jsonl"):
         self.folder = Path(folder)
@@ -22,23 +40,11 @@ class RunLog:
     def _load(self) -> list[dict]:
         if not self.path.exists():
             return []
-        raw = self.path.read_bytes()
-        lines = raw.split(b"\n")
-        records, good = [], 0
-        for i, line in enumerate(lines):
-            if not line.strip():
-                good += len(line) + 1
-                continue
-            try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError:
-                if i < len(lines) - 1 and any(x.strip() for x in lines[i + 1 :]):
-                    raise ValueError(f"{self.path}: line {i + 1} is not valid JSON (and is not the last line)")
-                warnings.warn(f"{self.path}: dropping a truncated last line (an interrupted write)", stacklevel=2)
-                with open(self.path, "r+b") as f:
-                    f.truncate(good)
-                break
-            good += len(line) + 1
+        records, truncated = read_jsonl(self.path)
+        if truncated is not None:
+            warnings.warn(f"{self.path}: dropping a truncated last line (an interrupted write)", stacklevel=2)
+            with open(self.path, "r+b") as f:
+                f.truncate(truncated)
         return records
 
     def done_ids(self) -> set[str]:

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from pruners import Pruner
+from pruners.registry import Registry
 
 from .frames import FrameCache
 from .llm import check_llm_pruner
@@ -156,33 +157,10 @@ class Backend(nn.Module, abc.ABC):
         return self.episode_state()
 
 
-BACKENDS: dict[str, type[Backend]] = {}
-
-
-def register_backend(name: str):
-    """Class decorator: register a `Backend` subclass under `name` (= `conf/model/<name>.yaml`)."""
-
-    def wrap(cls: type[Backend]) -> type[Backend]:
-        if not (isinstance(cls, type) and issubclass(cls, Backend)):
-            raise TypeError(f"register_backend({name!r}) takes a models.base.Backend subclass, got {cls!r}")
-        if name in BACKENDS:
-            raise ValueError(f"backend {name!r} is already registered ({BACKENDS[name].__name__})")
-        cls.name = name
-        BACKENDS[name] = cls
-        return cls
-
-    return wrap
-
-
-def list_backends() -> list[str]:
-    return sorted(BACKENDS)
-
-
-def backend_class(name: str) -> type[Backend]:
-    """The registered class of `name`; an unknown name raises `KeyError` listing the valid ones."""
-    if name not in BACKENDS:
-        raise KeyError(f"unknown backend {name!r}; valid names: {', '.join(list_backends())}")
-    return BACKENDS[name]
+BACKENDS = Registry("backend", base=Backend, set_name=True)
+register_backend = BACKENDS.register  # class decorator: a `Backend` subclass under `name` (= conf/model/<name>.yaml)
+list_backends = BACKENDS.names
+backend_class = BACKENDS.get  # the registered class of a name (`from_pretrained` for checkpoints)
 
 
 def build_backend(name: str, preset: str = "tiny", **cfg) -> Backend:

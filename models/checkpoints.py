@@ -17,7 +17,7 @@ from torch import Tensor, nn
 def seeded(seed: int) -> Iterator[None]:
     """Seed torch and draw weights inside the block with one intra-op thread (the caller's count is
     restored after): with two threads, the second thread's chunk of SigLIP's truncated-normal
-    patch-embedding draw came out ~1e-5 off in some processes (BENCHMARKS.md, session 14), so only
+    patch-embedding draw came out ~1e-5 off in some processes, so only
     the seed decides a preset's weights."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

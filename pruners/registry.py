@@ -1,33 +1,53 @@
-"""Name -> pruner class registry (names = `conf/pruner/<name>.yaml` stems = output folder prefixes)."""
+"""The one registry shape of every pluggable kind (pruners here; backends, envs and dataset loaders use the same
+class), and the pruner registry (names = `conf/pruner/<name>.yaml` stems = output folder prefixes)."""
 
 from __future__ import annotations
 
 from typing import Callable, TypeVar
 
-_REGISTRY: dict[str, type] = {}
-T = TypeVar("T", bound=type)
+T = TypeVar("T")
 
 
-def register_pruner(name: str) -> Callable[[T], T]:
-    """Class decorator that registers a pruner under `name`; a duplicate name raises."""
+class Registry:
+    """Names -> registered objects of one `kind`. `register(name)` is a decorator that refuses a duplicate name
+    and, with `base`, anything but a subclass of it (with `set_name`, the class's `name` becomes its registry
+    name); `get(name)` raises a `KeyError` listing the valid names."""
 
-    def deco(cls: T) -> T:
-        if name in _REGISTRY:
-            raise ValueError(f"pruner {name!r} is already registered by {_REGISTRY[name].__qualname__}")
-        cls.name = name
-        _REGISTRY[name] = cls
-        return cls
+    def __init__(self, kind: str, base: type | None = None, set_name: bool = False):
+        self.kind, self.base, self.set_name = kind, base, set_name
+        self.entries: dict[str, object] = {}
 
-    return deco
+    def register(self, name: str) -> Callable[[T], T]:
+        def deco(obj: T) -> T:
+            if self.base is not None and not (isinstance(obj, type) and issubclass(obj, self.base)):
+                base = f"{self.base.__module__}.{self.base.__qualname__}"
+                raise TypeError(f"register_{self.kind}({name!r}) takes a {base} subclass, got {obj!r}")
+            if name in self.entries:
+                raise ValueError(
+                    f"{self.kind} {name!r} is already registered by {getattr(self.entries[name], '__qualname__', '?')}"
+                )
+            if self.set_name:
+                obj.name = name
+            self.entries[name] = obj
+            return obj
+
+        return deco
+
+    def names(self) -> list[str]:
+        """Registered names, sorted."""
+        return sorted(self.entries)
+
+    def get(self, name: str):
+        if name not in self.entries:
+            raise KeyError(f"unknown {self.kind} {name!r}; valid names: {', '.join(self.names())}")
+        return self.entries[name]
 
 
-def list_pruners() -> list[str]:
-    """Registered pruner names, sorted."""
-    return sorted(_REGISTRY)
+PRUNERS = Registry("pruner", set_name=True)
+register_pruner = PRUNERS.register
+list_pruners = PRUNERS.names
 
 
 def build_pruner(name: str, **kwargs):
     """Instantiate the pruner `name`; `None`-valued kwargs are dropped (the class default applies)."""
-    if name not in _REGISTRY:
-        raise KeyError(f"unknown pruner {name!r}; valid names: {', '.join(list_pruners())}")
-    return _REGISTRY[name](**{k: v for k, v in kwargs.items() if v is not None})
+    return PRUNERS.get(name)(**{k: v for k, v in kwargs.items() if v is not None})

@@ -58,13 +58,13 @@ def test_every_backend_is_a_backend_and_records_its_calls(name):
 def test_registries_refuse_duplicates_and_unknown_names_list_the_valid_ones():
     with pytest.raises(ValueError, match="'streamvln' is already registered"):
         register_backend("streamvln")(backend_class("streamvln"))
-    with pytest.raises(TypeError, match="takes a models.base.Backend subclass"):
+    with pytest.raises(TypeError, match="register_backend.*takes a models.base.Backend subclass"):
         register_backend("mine")(object)
     with pytest.raises(KeyError, match="unknown backend 'streamvnl'; valid names: navila, streamvln"):
         backend_class("streamvnl")
     with pytest.raises(ValueError, match="'miniworld' is already registered"):
         register_env("miniworld")(ENVS["miniworld"])
-    with pytest.raises(TypeError, match="takes a VLNEnv subclass"):
+    with pytest.raises(TypeError, match="register_env.*takes a eval.envs.base.VLNEnv subclass"):
         register_env("mine")(dict)
     with pytest.raises(KeyError, match="unknown env 'habitat-lab'; valid names: habitat, kinematic, miniworld"):
         build_env("habitat-lab")

@@ -3,18 +3,7 @@
     python tools/collect.py outputs/multirun/2025-01-01_12-00-00 [--out DIR]
     python tools/collect.py outputs/ours_r0.9 outputs/none_r0.9 --out results/
 
-Reads every run folder written by `eval/run.py` (`config.yaml`, `episodes.jsonl` or its
-`episodes.rank*.jsonl` shards, `summary.json`, maybe `failed.txt`) under the given paths, read-only.
-Rows are methods (unpruned first, then SparseVLM, DivPrune, VisPruner, ours, the rest by name),
-column groups are pruning ratios, metrics SR / SPL / OS / nDTW (x100) and NE (m); the best value of
-each column among the complete pruned runs is bold. A run without `summary.json` (or with a stale one)
-but with finished episodes is *partial*: its means are recomputed from the episode records and marked
-`*`. Failed runs, runs without episodes and sweep jobs without a folder are listed as missing. One
-table per dataset. Writes `table1.md`, `table1.tex` and `table1.csv` (long format: one row per run
-and metric, with the standard error of each mean) to `--out` (default: the input folder, or the
-common parent of several); `--stderr` shows every value `± its standard error` in the tables too.
-`--paired random` (repeatable) also writes `paired_random.md` / `.csv`: each method minus that one, per
-column group and metric, on the episodes both runs finished, with paired standard errors.
+The library behind it (what it computes, reads and writes): `eval.analysis.tables`.
 """
 
 from __future__ import annotations

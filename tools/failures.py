@@ -2,21 +2,7 @@
 
     python tools/failures.py outputs/embedded [--out results/embedded] [--near 2.0] [--workers 2]
 
-Reads the run folders of `eval/run.py` under the given paths (as `tools/collect.py` finds them),
-read-only, and sorts every episode into one outcome, the first that applies:
-
-- `success`: STOP inside the success radius;
-- `other_object`: STOP outside it, nearer to another object's surface than to the goal object's and
-  within `--near` m of it (the agent went to the wrong object);
-- `stopped_after_reaching`: STOP elsewhere, after having been inside the radius (OS but not SR);
-- `stopped_short`: STOP elsewhere, never inside the radius;
-- `walked_past`: the step limit, after having been inside the radius;
-- `searching`: the step limit, never inside the radius.
-
-Where the records lack `final_position` (runs before it was recorded) the episode's actions are
-replayed in the run's env (deterministic; `--workers N` replays N run folders at a time). Prints a
-markdown table (percent of each run's episodes, runs ordered as in Table I) and writes `failures.md`
-and `failures.csv` to `--out` when given.
+The library behind it (what it computes, reads and writes): `eval.analysis.failures`.
 """
 
 from __future__ import annotations

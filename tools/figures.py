@@ -2,12 +2,7 @@
 
     python tools/figures.py outputs/multirun/<time>/table1.csv --efficiency outputs/profile/efficiency.csv
 
-(a) SPL (or `--metric`) against the pruning ratio, one line per method, the unpruned model as a
-dashed horizontal line; from `table1.csv` (tools/collect.py). (b) FPS (x) against SPL (y) at
-`--ratio` (0.9), bubble area proportional to the latency reduction in ms against the unpruned model;
-FPS and latency from the efficiency CSV of `profiling/run.py` (which must hold a `none` row and
-should be measured at the same ratio), SPL from `table1.csv`. Writes `fig1a_<metric>_vs_ratio` and
-`fig1b_fps_vs_<metric>` as PNG and PDF to `--out` (default: the folder of `table1.csv`).
+The library behind it (what it computes, reads and writes): `eval.analysis.figures`.
 """
 
 from __future__ import annotations

@@ -5,12 +5,7 @@ one, such as ToMe, VisionZip or ours_merge, is counted by the positions it keeps
     python tools/goal_coverage.py zoo/streamvln_zoo_miniworld --episodes 300 --ratios 0.7 0.9
     python tools/goal_coverage.py zoo/streamvln_zoo_miniworld --paths outputs/embedded/none_r0 --path-episodes 100
 
-Frames: each episode's start frame and, with `--paths` (a run folder of `eval/run.py`), every `--every`-th
-frame along that run's own paths (its recorded actions replayed). The goal's patches are those that change
-when the frame is rendered without the goal object (`tools/zoo_sanity.py`'s oracle); frames without any are
-left out, and so are pruners that select inside the LM. Pruners have their `conf/pruner` settings, as in
-`eval/run.py`. Per pruner and ratio: the mean share of the goal's patches kept (%), the share of frames with
-at least one kept (%), and the frames counted. Prints a markdown table; `--out` also writes it to a file.
+The library behind it (what it computes, reads and writes): `eval.analysis.coverage`.
 """
 
 from __future__ import annotations

@@ -6,11 +6,7 @@ latency of every request.
     python tools/robot_client.py --env miniworld --episode 3                    # an embedded-env episode
     python tools/robot_client.py --frames recorded/ --instruction "Walk to the door and stop."
 
-Two threads, as the paper's onboard setting: the inference thread sends a frame and queues the chunk
-of actions it gets back; the motor thread executes them (`--action-s` seconds each) and, when
-`--prefetch` actions of the chunk are left, hands over the newest frame so the next request runs
-while those actions execute. `--prefetch 0` waits for the chunk to finish; with `mode=step` that is
-the simulator loop of `eval/run.py`, action for action.
+The library behind it (what it computes, reads and writes): `eval.serving.client`.
 """
 
 from __future__ import annotations

@@ -4,14 +4,7 @@
     python tools/visualize_tokens.py --frames my_frames/ --instruction "Go to the red box." --ratio 0.8
     python tools/visualize_tokens.py --checkpoint /ckpt/StreamVLN_... --pruners ours,divprune,vispruner
 
-Frames come from the embedded MiniWorld benchmark (the expert's first `--steps` frames of a
-val_unseen episode) or from a folder of images (sorted by name). The last frame is the current one;
-the memory frames are those StreamVLN shows at that step on a window's first call
-(`models.streamvln.history_indices`). For each pruner the StreamVLN backend (tiny preset or a
-checkpoint) encodes the frames and selects exactly as in an evaluation step (`visual_tokens`).
-One PNG: rows = pruners, columns = memory frames then the current frame, as the vision tower sees
-them (resized, cropped to the patch grid), pruned patches darkened, kept patches outlined.
-In-LLM pruners (SparseVLM, FastV) choose tokens inside the LLM and are not drawn.
+The library behind it (what it computes, reads and writes): `eval.analysis.tokens`.
 """
 
 from __future__ import annotations

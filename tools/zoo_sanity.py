@@ -6,7 +6,7 @@ covers fewer patches than the budget, the random pruner's own choice: random plu
     python tools/zoo_sanity.py zoo/streamvln_zoo_miniworld --style goal --episodes 100
     python tools/zoo_sanity.py zoo/streamvln_zoo_miniworld --modes full,oracle --episodes 30 --actions
 
-The oracle must beat random by >= 10 SR points before the agent is used to compare pruners.
+The library behind it (what it computes, reads and writes): `zoo.sanity`.
 """
 
 from __future__ import annotations

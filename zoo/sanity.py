@@ -3,8 +3,7 @@ everything, nothing (black frames), a random 10 % of the tokens, or an oracle's 
 change most when the goal object is removed from the scene, rendered both ways, then, where the goal
 covers fewer patches than the budget, the random pruner's own choice: random plus the goal).
 
-    python tools/zoo_sanity.py zoo/streamvln_zoo_miniworld --style goal --episodes 100
-    python tools/zoo_sanity.py zoo/streamvln_zoo_miniworld --modes full,oracle --episodes 30 --actions
+The command line is `tools/zoo_sanity.py`.
 
 The oracle must beat random by >= 10 SR points before the agent is used to compare pruners.
 """

@@ -1,10 +1,7 @@
 """Train the model-zoo agent: the StreamVLN architecture (`model.preset=zoo_miniworld`) on the embedded
 MiniWorld benchmark, by behaviour cloning of the shortest-path expert and DAgger rounds.
 
-    python tools/train_zoo.py                      # conf/train_zoo.yaml
-    python tools/train_zoo.py stages='[{style: goal, episodes: 50}]' dagger_rounds=1 max_minutes=5
-    python tools/train_zoo.py 'stages=[{style: goal, episodes: 800}, {style: r2r, episodes: 300,
-        success_distance: 3.0, max_steps: 250}]'     # a stage's own success radius and step limit
+The command line is `tools/train_zoo.py`.
 
 Every sample is one model call: the instruction, the call's memory frames and current frame, and as
 target the expert's next `chunk` actions written as StreamVLN's action symbols followed by

@@ -2,8 +2,7 @@
 episodes: a pruner that selects before the LM can only help the agent find the goal if it keeps them (a merging
 one, such as ToMe, VisionZip or ours_merge, is counted by the positions it keeps, not by what its means carry).
 
-    python tools/goal_coverage.py zoo/streamvln_zoo_miniworld --episodes 300 --ratios 0.7 0.9
-    python tools/goal_coverage.py zoo/streamvln_zoo_miniworld --paths outputs/embedded/none_r0 --path-episodes 100
+The command line is `tools/goal_coverage.py`.
 
 Frames: each episode's start frame and, with `--paths` (a run folder of `eval/run.py`), every `--every`-th
 frame along that run's own paths (its recorded actions replayed). The goal's patches are those that change

@@ -1,6 +1,6 @@
 """How the embedded agent fails: the episodes of MiniWorld evaluation runs by outcome.
 
-    python tools/failures.py outputs/embedded [--out results/embedded] [--near 2.0] [--workers 2]
+The command line is `tools/failures.py`.
 
 Reads the run folders of `eval/run.py` under the given paths (as `tools/collect.py` finds them),
 read-only, and sorts every episode into one outcome, the first that applies:

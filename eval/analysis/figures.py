@@ -1,6 +1,6 @@
 """The paper's Figure 1 from the results tables.
 
-    python tools/figures.py outputs/multirun/<time>/table1.csv --efficiency outputs/profile/efficiency.csv
+The command line is `tools/figures.py`.
 
 (a) SPL (or `--metric`) against the pruning ratio, one line per method, the unpruned model as a
 dashed horizontal line; from `table1.csv` (tools/collect.py). (b) FPS (x) against SPL (y) at

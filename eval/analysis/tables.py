@@ -1,7 +1,6 @@
 """Build the paper's Table I from evaluation run folders.
 
-    python tools/collect.py outputs/multirun/2025-01-01_12-00-00 [--out DIR]
-    python tools/collect.py outputs/ours_r0.9 outputs/none_r0.9 --out results/
+The command line is `tools/collect.py`.
 
 Reads every run folder written by `eval/run.py` (`config.yaml`, `episodes.jsonl` or its
 `episodes.rank*.jsonl` shards, `summary.json`, maybe `failed.txt`) under the given paths, read-only.
@@ -29,6 +28,7 @@ from pathlib import Path
 import yaml
 
 from eval.metrics import aggregate, standard_errors
+from eval.records import read_jsonl
 
 METRICS = {"SR": "success", "SPL": "spl", "OS": "oracle_success", "NE": "navigation_error", "nDTW": "ndtw"}
 LOWER_IS_BETTER = {"NE"}
@@ -136,17 +136,10 @@ def read_episodes(folder: Path, warnings: list[str]) -> list[dict]:
     last line (an interrupted write) is skipped with a warning."""
     records, seen = [], set()
     for path in episode_files(folder):
-        lines = path.read_text(encoding="utf-8", errors="replace").split("\n")
-        for i, line in enumerate(lines):
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                if any(x.strip() for x in lines[i + 1 :]):
-                    raise ValueError(f"{path}: line {i + 1} is not valid JSON (and is not the last line)")
-                warnings.append(f"{path}: skipping a truncated last line (an interrupted write)")
-                break
+        found, truncated = read_jsonl(path)
+        if truncated is not None:
+            warnings.append(f"{path}: skipping a truncated last line (an interrupted write)")
+        for rec in found:
             key = str(rec.get("episode_id"))
             if key not in seen:
                 seen.add(key)

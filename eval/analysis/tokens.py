@@ -1,8 +1,6 @@
 """Which visual tokens each pruner keeps, drawn over the frames (the paper's qualitative figure).
 
-    python tools/visualize_tokens.py --out tokens.png                       # MiniWorld episode 0
-    python tools/visualize_tokens.py --frames my_frames/ --instruction "Go to the red box." --ratio 0.8
-    python tools/visualize_tokens.py --checkpoint /ckpt/StreamVLN_... --pruners ours,divprune,vispruner
+The command line is `tools/visualize_tokens.py`.
 
 Frames come from the embedded MiniWorld benchmark (the expert's first `--steps` frames of a
 val_unseen episode) or from a folder of images (sorted by name). The last frame is the current one;

@@ -6,7 +6,9 @@ import math
 
 import numpy as np
 
-from ..datasets import Episode
+from pruners.registry import Registry
+
+from ..episode import Episode
 
 FORWARD_M, TURN_DEG = 0.25, 15.0  # VLN-CE: MOVE_FORWARD 0.25 m, TURN_LEFT / TURN_RIGHT 15 degrees
 ACTIONS, ACTION_NAMES = (0, 1, 2, 3), "0 (STOP), 1 (FORWARD), 2 (LEFT) or 3 (RIGHT)"
@@ -78,29 +80,12 @@ class VLNEnv:
         raise NotImplementedError
 
 
-ENVS: dict[str, type[VLNEnv]] = {}
-
-
-def register_env(name: str):
-    """Class decorator: register a `VLNEnv` subclass under `name` (= `conf/env/<name>.yaml`)."""
-
-    def wrap(cls: type[VLNEnv]) -> type[VLNEnv]:
-        if not (isinstance(cls, type) and issubclass(cls, VLNEnv)):
-            raise TypeError(f"register_env({name!r}) takes a VLNEnv subclass, got {cls!r}")
-        if name in ENVS:
-            raise ValueError(f"env {name!r} is already registered ({ENVS[name].__name__})")
-        ENVS[name] = cls
-        return cls
-
-    return wrap
-
-
-def list_envs() -> list[str]:
-    return sorted(ENVS)
+REGISTRY = Registry("env", base=VLNEnv)
+ENVS = REGISTRY.entries
+register_env = REGISTRY.register  # class decorator: a `VLNEnv` subclass under `name` (= conf/env/<name>.yaml)
+list_envs = REGISTRY.names
 
 
 def build_env(name: str, **cfg) -> VLNEnv:
     """An environment by registry name; an unknown name raises `KeyError` listing the valid ones."""
-    if name not in ENVS:
-        raise KeyError(f"unknown env {name!r}; valid names: {', '.join(list_envs())}")
-    return ENVS[name](**cfg)
+    return REGISTRY.get(name)(**cfg)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..datasets import Episode
+from ..episode import Episode
 from ..paths import ROOT
 from .base import FORWARD_M, TURN_DEG, VLNEnv, register_env
 

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from ..datasets import Episode
+from ..episode import Episode
 from .base import FORWARD_M, TURN_DEG, VLNEnv, register_env, yaw_of
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..datasets import Episode
+from ..episode import Episode
 from .base import FORWARD_M, TURN_DEG, VLNEnv, register_env, yaw_of
 
 CELL = 0.1

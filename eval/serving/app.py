@@ -1,7 +1,6 @@
 """Robot deployment server: one model, many navigation sessions over HTTP (FastAPI + uvicorn).
 
-    python tools/serve.py pruner=ours ratio=0.9                 # http://127.0.0.1:8000, tiny StreamVLN
-    python tools/serve.py model.checkpoint=/ckpt/StreamVLN model.device=cuda model.dtype=bfloat16 serve.port=8001
+The command line is `tools/serve.py`.
 
 The config is `conf/serve.yaml`: every group and key of `eval/run.py`'s `conf/config.yaml` plus `serve`.
 

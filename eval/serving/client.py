@@ -2,9 +2,7 @@
 caller's (motor) thread while an inference thread has the next request in flight, and prints the
 latency of every request.
 
-    python tools/serve.py &                                                     # the server
-    python tools/robot_client.py --env miniworld --episode 3                    # an embedded-env episode
-    python tools/robot_client.py --frames recorded/ --instruction "Walk to the door and stop."
+The command line is `tools/robot_client.py`.
 
 Two threads, as the paper's onboard setting: the inference thread sends a frame and queues the chunk
 of actions it gets back; the motor thread executes them (`--action-s` seconds each) and, when
