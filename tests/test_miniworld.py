@@ -183,7 +183,7 @@ def test_signs_avoid_doorways():
 
 
 def test_landmark_radii_match_the_miniworld_entities():
-    from eval.envs.miniworld import _miniworld
+    from eval.envs.miniworld.rendering import _miniworld
 
     skip_unless_miniworld_renders()
     mw, entity = _miniworld()
@@ -241,7 +241,8 @@ def test_texture_rows_give_the_rgb_pyglet_decodes(name):
 def test_the_texture_loader_uploads_the_image_rows_with_mipmaps():
     from pyglet import gl
 
-    from eval.envs.miniworld import MiniWorldVLN, _load_texture, texture_rows
+    from eval.envs.miniworld import MiniWorldVLN, texture_rows
+    from eval.envs.miniworld.rendering import _load_texture
 
     skip_unless_miniworld_renders()
     MiniWorldVLN(image_size=16).reset(load_miniworld("val_unseen", 1)[0])  # a current GL context

@@ -1,4 +1,4 @@
-# Embedded MiniWorld houses (eval/envs/miniworld.py): CPU rendering through EGL, walls, geodesic distances.
+# Embedded MiniWorld houses (eval/envs/miniworld/): CPU rendering through EGL, walls, geodesic distances.
 name: miniworld
 max_steps: ${oc.select:dataset.max_steps,500}               # the dataset's protocol where it sets one, else VLN-CE's
 image_size: null   # frame side (px); null: the model's input size (zoo agent 168, SigLIP-so400m 384)
