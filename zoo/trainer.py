@@ -595,202 +595,219 @@ def train(cfg: DictConfig, out: Path) -> dict:
     model and `resume: true` goes on from that check: it collects the rollouts again (seeded, and by the
     saved weights that acted), restores weights, optimiser, schedule and generators, and ends with the
     weights an uninterrupted run would have (on the same device and threads, within `max_minutes`)."""
-    torch.manual_seed(cfg.seed)
-    torch.set_num_threads(int(cfg.threads))
-    rng = np.random.default_rng(cfg.seed)
-    start = time.time()
-    deadline = start + 60 * float(cfg.max_minutes)  # this process's budget (a resumed run gets its own)
-    device = str(cfg.device)
-    procs = cfg.update_procs
-    if isinstance(procs, bool) or not isinstance(procs, int) or procs < 1:
-        raise ValueError(f"update_procs must be an int >= 1, got {procs!r}")
-    if procs > 1 and device != "cpu":
-        raise ValueError(f"update_procs > 1 shares updates out to CPU processes; got device={device!r} (use 1)")
+    return TrainingRun(cfg, out).run()
 
-    backend = overrides(cfg, "model")
-    if cfg.init:  # fine-tune a checkpoint, with the preset's backend settings
-        model = StreamVLN.from_pretrained(
-            str(cfg.init), dtype="float32", **{**PRESETS[cfg.preset].get("model", {}), **backend}
-        )
-    else:
-        model = recipe_model(cfg, cfg.seed)
-    model.to(device)
-    size = model.vision.config.image_size
-    stage_cfgs = [stage_config(cfg, stage) for stage in cfg.stages]  # checked before any work
-    decay = float(cfg.ema)
-    if not 0.0 <= decay < 1.0:
-        raise ValueError(f"ema must be in [0, 1) (0: off), got {decay}")
-    if cfg.lm_last_layer not in LAST_LAYER:
-        raise ValueError(f"lm_last_layer must be one of {LAST_LAYER}, got {cfg.lm_last_layer!r}")
-    if not isinstance(cfg.memory_grad, bool):
-        raise ValueError(f"memory_grad must be true or false, got {cfg.memory_grad!r}")
-    state = resume_state(cfg, out) if cfg.resume else None
-    logger, step = _logger(cfg, out), [0]
-    kept_state: dict = {}  # the weights last saved: a later stage starts from them
-    replayed: list[Rollout] = []  # the earlier stages' rollouts, which later stages train on too (`replay`)
-    trail: dict = {}  # per stage: the weights that acted in each round's rollouts, and its picked episodes
-    report = {"stages": [], "config": OmegaConf.to_container(cfg)}
-    spent = 0.0  # minutes of the processes this run resumed from
-    phases = dict.fromkeys(PHASES, 0.0)  # minutes per part of the run (with the processes it resumed from)
-    if state is not None:
-        kept_state.update(state["kept"])
-        trail = state["trail"]
-        step[0] = state["step"]
-        spent = state["report"]["minutes"]
-        phases.update(state["report"].get("phase_minutes", {}))
-        resumed = {"stage": state["stage"], "round": state["round"], "minutes": spent}
-        report.update(stages=state["report"]["stages"], resumed=[*state["report"].get("resumed", []), resumed])
+
+class TrainingRun:
+    """One run of `train`: the model, the generators, the report and what resuming needs."""
+
+    def __init__(self, cfg: DictConfig, out: Path):
+        torch.manual_seed(cfg.seed)
+        torch.set_num_threads(int(cfg.threads))
+        self.cfg, self.out = cfg, out
+        self.rng = np.random.default_rng(cfg.seed)
+        self.start = time.time()
+        self.deadline = self.start + 60 * float(cfg.max_minutes)  # this process's budget (a resumed run gets its own)
+        device = str(cfg.device)
+        procs = cfg.update_procs
+        if isinstance(procs, bool) or not isinstance(procs, int) or procs < 1:
+            raise ValueError(f"update_procs must be an int >= 1, got {procs!r}")
+        if procs > 1 and device != "cpu":
+            raise ValueError(f"update_procs > 1 shares updates out to CPU processes; got device={device!r} (use 1)")
+        backend = overrides(cfg, "model")
+        if cfg.init:  # fine-tune a checkpoint, with the preset's backend settings
+            self.model = StreamVLN.from_pretrained(
+                str(cfg.init), dtype="float32", **{**PRESETS[cfg.preset].get("model", {}), **backend}
+            )
+        else:
+            self.model = recipe_model(cfg, cfg.seed)
+        self.model.to(device)
+        self.stage_cfgs = [stage_config(cfg, stage) for stage in cfg.stages]  # checked before any work
+        self.decay = float(cfg.ema)
+        if not 0.0 <= self.decay < 1.0:
+            raise ValueError(f"ema must be in [0, 1) (0: off), got {self.decay}")
+        if cfg.lm_last_layer not in LAST_LAYER:
+            raise ValueError(f"lm_last_layer must be one of {LAST_LAYER}, got {cfg.lm_last_layer!r}")
+        if not isinstance(cfg.memory_grad, bool):
+            raise ValueError(f"memory_grad must be true or false, got {cfg.memory_grad!r}")
+        self.state = resume_state(cfg, out) if cfg.resume else None
+        self.logger, self.step = _logger(cfg, out), 0
+        self.kept_state: dict = {}  # the weights last saved: a later stage starts from them
+        self.trail: dict = {}  # per stage: the weights that acted in each round's rollouts, and its picked episodes
+        self.report = {"stages": [], "config": OmegaConf.to_container(cfg)}
+        self.spent = 0.0  # minutes of the processes this run resumed from
+        self.phases = dict.fromkeys(PHASES, 0.0)  # minutes per part of the run (with the processes it resumed from)
+        if self.state is not None:
+            state = self.state
+            self.kept_state.update(state["kept"])
+            self.trail = state["trail"]
+            self.step = state["step"]
+            self.spent = state["report"]["minutes"]
+            self.phases.update(state["report"].get("phase_minutes", {}))
+            resumed = {"stage": state["stage"], "round": state["round"], "minutes": self.spent}
+            self.report.update(
+                stages=state["report"]["stages"], resumed=[*state["report"].get("resumed", []), resumed]
+            )
 
     @contextlib.contextmanager
-    def timed(phase: str):
+    def timed(self, phase: str):
         begun = time.time()
         try:
             yield
         finally:
-            phases[phase] += (time.time() - begun) / 60
+            self.phases[phase] += (time.time() - begun) / 60
 
-    def log(row: dict) -> None:
-        step[0] += 1
-        if logger is not None:
-            logger.log(row, step=step[0])
+    def log(self, row: dict) -> None:
+        self.step += 1
+        if self.logger is not None:
+            self.logger.log(row, step=self.step)
 
-    def checkpoint(index: int, style: str, rounds: list[dict], data: list[Rollout], policy, ema, optim) -> None:
+    def checkpoint(self, index: int, style: str, rounds: list[dict], data: list[Rollout], policy, ema, optim) -> None:
         """Record the round; save `policy`'s weights when they are the ones to keep (`keep`: every
         round's, or the best held-out SR's so far, ties to the later round); save what resuming needs
         (with the trained model, its average `ema` and optimiser `optim`)."""
+        cfg, out, report = self.cfg, self.out, self.report
         srs = [r["success"] for r in rounds]
         save = cfg.keep == "last" or srs[-1] >= max(srs)
         weights = {k: v.detach().clone() for k, v in policy.state_dict().items()}  # never changed in place
         if save:
             policy.save_pretrained(out)
-            kept_state.clear()
-            kept_state.update(weights)
+            self.kept_state.clear()
+            self.kept_state.update(weights)
         kept = len(rounds) - 1 if save else report["stages"][index]["kept_round"]
         samples = sum(len(r.calls) for r in data)
         report["stages"][index:] = [{"style": style, "samples": samples, "eval": rounds, "kept_round": kept}]
-        report["minutes"] = spent + (time.time() - start) / 60
-        report["phase_minutes"] = dict(phases)
+        report["minutes"] = self.spent + (time.time() - self.start) / 60
+        report["phase_minutes"] = dict(self.phases)
         (out / "train.json").write_text(json.dumps(report, indent=2))
-        parts = ", ".join(f"{k} {v:.1f}" for k, v in phases.items())
+        parts = ", ".join(f"{k} {v:.1f}" for k, v in self.phases.items())
         print(
             f"{style}: round {len(rounds) - 1} SR {srs[-1]:.1f}, keeping round {kept} "
             f"({report['minutes']:.1f} min: {parts})",
             flush=True,
         )
-        log({f"{style}/sr": srs[-1], f"{style}/spl": rounds[-1]["spl"]})
-        trail[index]["policies"].append(weights)
+        self.log({f"{style}/sr": srs[-1], f"{style}/spl": rounds[-1]["spl"]})
+        self.trail[index]["policies"].append(weights)
         resume = {
             "stage": index,
             "round": len(rounds) - 1,
             "config": OmegaConf.to_container(cfg),
-            "model": model.state_dict(),
+            "model": self.model.state_dict(),
             "ema": None if ema is None else ema.state_dict(),
             "optim": None if optim is None else [part.state_dict() for part in optim],
-            "rng": rng.bit_generator.state,
+            "rng": self.rng.bit_generator.state,
             "torch_rng": torch.get_rng_state(),
-            "step": step[0],
+            "step": self.step,
             "report": report,
-            "kept": kept_state,
-            "trail": trail,
+            "kept": self.kept_state,
+            "trail": self.trail,
         }
         torch.save(resume, out / "resume.pt.tmp")
         (out / "resume.pt.tmp").replace(out / "resume.pt")  # whole or not at all
 
-    def actor(weights: dict) -> StreamVLN:
+    def actor(self, weights: dict) -> StreamVLN:
         """A copy of the model with `weights` (the ones that acted in an earlier round's rollouts)."""
-        acting = copy.deepcopy(model)
+        acting = copy.deepcopy(self.model)
         acting.load_state_dict(weights)
         return acting.eval()
 
-    try:
-        for index, (stage, scfg) in enumerate(zip(cfg.stages, stage_cfgs)):
-            # rounds this stage had checked before the run was resumed (None: none; inf: all, it ended)
-            if state is None or index > state["stage"]:
-                done = None
-            else:
-                done = math.inf if index < state["stage"] else state["round"]
-            if done == math.inf and not cfg.replay:
-                continue  # its rollouts are not needed again
-            env = MiniWorldVLN(
-                image_size=size,
-                success_distance=float(scfg.success_distance),
-                max_steps=int(scfg.max_steps),
-                **overrides(cfg, "env"),
+    def run(self) -> dict:
+        replayed: list[Rollout] = []  # the earlier stages' rollouts, which later stages train on too (`replay`)
+        try:
+            for index, (stage, scfg) in enumerate(zip(self.cfg.stages, self.stage_cfgs)):
+                data = self.run_stage(index, stage, scfg, replayed)
+                if data is not None and self.cfg.replay:
+                    replayed = data
+            (self.out / "resume.pt").unlink(missing_ok=True)  # the run ended: nothing to resume
+        finally:
+            if self.logger is not None:
+                self.logger.finish()
+        return self.report
+
+    def run_stage(self, index: int, stage, scfg: DictConfig, replayed: list[Rollout]) -> list[Rollout] | None:
+        """Behaviour cloning and the DAgger rounds of one stage (those after the resumed check); returns the
+        stage's rollouts, None when they are not needed again (a stage that ended before the resumed one)."""
+        cfg, model, state, rng = self.cfg, self.model, self.state, self.rng
+        # rounds this stage had checked before the run was resumed (None: none; inf: all, it ended)
+        if state is None or index > state["stage"]:
+            done = None
+        else:
+            done = math.inf if index < state["stage"] else state["round"]
+        if done == math.inf and not cfg.replay:
+            return None  # its rollouts are not needed again
+        env = MiniWorldVLN(
+            image_size=model.vision.config.image_size,
+            success_distance=float(scfg.success_distance),
+            max_steps=int(scfg.max_steps),
+            **overrides(cfg, "env"),
+        )
+        workers = Workers(worker_count(cfg.workers), env, scfg, int(cfg.threads))
+        episodes = load_miniworld("train", int(stage.episodes), stage.style)
+        search = stage.style == "goal"
+        with self.timed("rollouts"):
+            data = replayed + workers.map(
+                None,
+                [
+                    ("rollout", e, 1.0, rollout_seed(cfg.seed, index, 0, i), search, model.grid)
+                    for i, e in enumerate(episodes)
+                ],
             )
-            workers = Workers(worker_count(cfg.workers), env, scfg, int(cfg.threads))
-            episodes = load_miniworld("train", int(stage.episodes), stage.style)
-            search = stage.style == "goal"
-            with timed("rollouts"):
-                data = replayed + workers.map(
-                    None,
-                    [
-                        ("rollout", e, 1.0, rollout_seed(cfg.seed, index, 0, i), search, model.grid)
-                        for i, e in enumerate(episodes)
-                    ],
-                )
-            if done is not None:  # the rollouts of the rounds checked before, by the weights that acted in them
-                past = trail[index]
-                for r, picks in enumerate(past["picks"], start=1):
-                    weights = past["policies"][r - 1]
-                    with timed("rollouts"):
-                        data += workers.map(
-                            actor(weights), dagger_tasks(cfg, episodes, picks, index, r, search, model.grid)
-                        )
-            if done == math.inf:
-                replayed = data
+        if done is not None:  # the rollouts of the rounds checked before, by the weights that acted in them
+            past = self.trail[index]
+            for r, picks in enumerate(past["picks"], start=1):
+                weights = past["policies"][r - 1]
+                with self.timed("rollouts"):
+                    data += workers.map(
+                        self.actor(weights), dagger_tasks(cfg, episodes, picks, index, r, search, model.grid)
+                    )
+        if done == math.inf:
+            return data
+        bc_steps = math.ceil(float(scfg.bc_epochs) * sum(len(r.calls) for r in data) / int(cfg.batch_size))
+        rounds_steps = [int(scfg.dagger_steps)] * int(scfg.dagger_rounds)
+        ema = averaged(model, self.decay)  # the stage's averaged weights (`ema`), or None
+        policy = model if ema is None else ema.module  # what acts, is checked and is saved
+        # one schedule for the stage; a stage without updates only collects its rollouts (for `replay`)
+        optim = optimiser(model, cfg, bc_steps + sum(rounds_steps)) if bc_steps + sum(rounds_steps) else None
+        skip = int(cfg.eval_skip)  # held-out episodes kept apart for the reported evaluations
+        held_out = load_miniworld("val_unseen", skip + int(cfg.eval_episodes), stage.style)[skip:]
+        if done is None:
+            self.trail[index] = {"policies": [], "picks": []}
+            ran = 0
+            if optim is not None:
+                with self.timed("updates"):
+                    ran = fit(model, data, bc_steps, cfg, rng, self.log, self.deadline, optim, ema)
+            with self.timed("checks"):
+                rounds = [{**evaluate(policy, workers, held_out), "updates": ran}]  # round 0: behaviour cloning
+            self.checkpoint(index, stage.style, rounds, data, policy, ema, optim)
+        else:  # go on from the state after check `done`
+            model.load_state_dict(state["model"])
+            if ema is not None:
+                ema.load_state_dict(state["ema"])
+            for part, saved in zip(optim or (), state["optim"] or ()):
+                part.load_state_dict(saved)
+            rng.bit_generator.state = state["rng"]
+            torch.set_rng_state(state["torch_rng"])
+            rounds = self.report["stages"][index]["eval"]
+            print(f"{stage.style}: resumed after round {done} ({self.spent:.1f} min before)", flush=True)
+        collect_s = 0.0  # the last round's rollout time: no round starts that could not train after them
+        for r, steps in enumerate(rounds_steps, start=1):
+            if r <= (done or 0):
                 continue
-            bc_steps = math.ceil(float(scfg.bc_epochs) * sum(len(r.calls) for r in data) / int(cfg.batch_size))
-            rounds_steps = [int(scfg.dagger_steps)] * int(scfg.dagger_rounds)
-            ema = averaged(model, decay)  # the stage's averaged weights (`ema`), or None
-            policy = model if ema is None else ema.module  # what acts, is checked and is saved
-            # one schedule for the stage; a stage without updates only collects its rollouts (for `replay`)
-            optim = optimiser(model, cfg, bc_steps + sum(rounds_steps)) if bc_steps + sum(rounds_steps) else None
-            skip = int(cfg.eval_skip)  # held-out episodes kept apart for the reported evaluations
-            held_out = load_miniworld("val_unseen", skip + int(cfg.eval_episodes), stage.style)[skip:]
-            if done is None:
-                trail[index] = {"policies": [], "picks": []}
-                ran = 0
-                if optim is not None:
-                    with timed("updates"):
-                        ran = fit(model, data, bc_steps, cfg, rng, log, deadline, optim, ema)
-                with timed("checks"):
-                    rounds = [{**evaluate(policy, workers, held_out), "updates": ran}]  # round 0: behaviour cloning
-                checkpoint(index, stage.style, rounds, data, policy, ema, optim)
-            else:  # go on from the state after check `done`
-                model.load_state_dict(state["model"])
-                if ema is not None:
-                    ema.load_state_dict(state["ema"])
-                for part, saved in zip(optim or (), state["optim"] or ()):
-                    part.load_state_dict(saved)
-                rng.bit_generator.state = state["rng"]
-                torch.set_rng_state(state["torch_rng"])
-                rounds = report["stages"][index]["eval"]
-                print(f"{stage.style}: resumed after round {done} ({spent:.1f} min before)", flush=True)
-            collect_s = 0.0  # the last round's rollout time: no round starts that could not train after them
-            for r, steps in enumerate(rounds_steps, start=1):
-                if r <= (done or 0):
-                    continue
-                if time.time() + collect_s > deadline:
-                    break
-                begun = time.time()
-                picks = np.sort(rng.choice(len(episodes), min(len(episodes), int(scfg.dagger_episodes)), replace=False))
-                trail[index]["picks"].append(picks.tolist())
-                with timed("rollouts"):
-                    data += workers.map(policy, dagger_tasks(cfg, episodes, picks, index, r, search, model.grid))
-                collect_s = time.time() - begun
-                with timed("updates"):
-                    ran = fit(model, data, steps, cfg, rng, log, deadline, optim, ema)
-                with timed("checks"):
-                    rounds.append({**evaluate(policy, workers, held_out), "updates": ran})
-                checkpoint(index, stage.style, rounds, data, policy, ema, optim)
-            model.load_state_dict(kept_state)  # `keep: best`: the next stage goes on from the kept round
-            if cfg.replay:
-                replayed = data
-        (out / "resume.pt").unlink(missing_ok=True)  # the run ended: nothing to resume
-    finally:
-        if logger is not None:
-            logger.finish()
-    return report
+            if time.time() + collect_s > self.deadline:
+                break
+            begun = time.time()
+            picks = np.sort(rng.choice(len(episodes), min(len(episodes), int(scfg.dagger_episodes)), replace=False))
+            self.trail[index]["picks"].append(picks.tolist())
+            with self.timed("rollouts"):
+                data += workers.map(policy, dagger_tasks(cfg, episodes, picks, index, r, search, model.grid))
+            collect_s = time.time() - begun
+            with self.timed("updates"):
+                ran = fit(model, data, steps, cfg, rng, self.log, self.deadline, optim, ema)
+            with self.timed("checks"):
+                rounds.append({**evaluate(policy, workers, held_out), "updates": ran})
+            self.checkpoint(index, stage.style, rounds, data, policy, ema, optim)
+        model.load_state_dict(self.kept_state)  # `keep: best`: the next stage goes on from the kept round
+        return data
 
 
 def _logger(cfg: DictConfig, out: Path):
