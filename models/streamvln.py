@@ -307,9 +307,10 @@ class StreamVLN(Backend):
 
     def save_pretrained(self, folder: str | Path, max_shard_bytes: int = 2**30, tower: str | None = None) -> None:
         """Write the weights, config and the offline tokenizer in the released StreamVLN layout; `tower` is
-        `mm_vision_tower` (default: the loaded checkpoint's, or `stprune/siglip-<preset>`). `window` (steps per window, 32 when absent, as
-        released), `keep_positions` (false when absent), `vision_window` (null when absent: global
-        attention) and `stop_bias` (the decoding's STOP logit bias, 0 when absent) are this project's fields."""
+        `mm_vision_tower` (default: the loaded checkpoint's, or `stprune/siglip-<preset>`). `window` (steps per
+        window, 32 when absent, as released), `keep_positions` (false when absent), `vision_window` (null when
+        absent: global attention) and `stop_bias` (the decoding's STOP logit bias, 0 when absent) are this
+        project's fields."""
         folder = Path(folder)
         llm, vision = self.llm.config, self.vision.config
         config = {

@@ -15,6 +15,7 @@ import argparse
 import time
 from collections import defaultdict
 
+from eval.analysis.markdown import markdown_table
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld
 from models import backend_class, list_backends
 from pruners import build_pruner
@@ -79,19 +80,22 @@ def run(
 
 def table(stats: dict) -> str:
     """Markdown: throughput and each part's share of the total (render + act) time."""
-    rows = [
-        "| pruner | episodes/s | steps/s | ms/step | render | vision | pruner | LLM | other |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+    rows = []
     for name, t in stats.items():
         total = t["act"] + t["render"]
         t["other"] = t["act"] - t["vision"] - t["pruner"] - t["llm"]
-        shares = " | ".join(f"{100 * t[k] / total:.0f} %" for k in PARTS)
+        shares = [f"{100 * t[k] / total:.0f} %" for k in PARTS]
         rows.append(
-            f"| {name} | {t['episodes'] / total:.2f} | {t['steps'] / total:.1f} | "
-            f"{1e3 * total / t['steps']:.1f} | {shares} |"
+            [
+                name,
+                f"{t['episodes'] / total:.2f}",
+                f"{t['steps'] / total:.1f}",
+                f"{1e3 * total / t['steps']:.1f}",
+                *shares,
+            ]
         )
-    return "\n".join(rows)
+    head = ["pruner", "episodes/s", "steps/s", "ms/step", "render", "vision", "pruner", "LLM", "other"]
+    return "\n".join(markdown_table(head, rows))
 
 
 def main() -> None:

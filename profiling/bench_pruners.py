@@ -20,6 +20,7 @@ from typing import Callable
 
 import torch
 
+from eval.analysis.markdown import markdown_table
 from profiling.timers import measure
 from pruners import LLMPruner, TokenBatch, build_pruner, list_pruners
 from pruners._common import normalize
@@ -72,11 +73,9 @@ def make_batch(device: torch.device, gen: torch.Generator) -> TokenBatch:
 
 def bench_core(device, keeps, repeats, naive_repeats, naive_limit_s, gen) -> list[str]:
     """Table 1: A-MMR per workload vs (a) and (b); `ours step` = current frame + pooled history."""
-    rows = [
-        "| workload | greedy steps | ours median / p90 (ms) | (a) naive (ms) | (b) floor (ms) "
-        "| (a) / ours | ours / (b) | same picks as (a) |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+    head = ["workload", "greedy steps", "ours median / p90 (ms)", "(a) naive (ms)", "(b) floor (ms)", "(a) / ours"]
+    head += ["ours / (b)", "same picks as (a)"]
+    rows = []
     cur = torch.randn(N, D, generator=gen).to(device)
     hist = torch.randn(T * N, D, generator=gen).to(device)
     imp_cur, imp_hist = base_importance(cur, cur.mean(0)), base_importance(hist, hist.mean(0))
@@ -102,17 +101,14 @@ def bench_core(device, keeps, repeats, naive_repeats, naive_limit_s, gen) -> lis
             else:
                 naive, speed, same = f"skipped (est. {est_s:.0f} s)", "-", "-"
             steps = sum(kk for _, _, kk in work)
-            rows.append(
-                f"| {name} | {steps} | {med:.1f} / {p90:.1f} | {naive} | {fmed:.1f} | {speed} "
-                f"| {med / fmed:.2f} | {same} |"
-            )
-    return rows
+            rows.append([name, steps, f"{med:.1f} / {p90:.1f}", naive, f"{fmed:.1f}", speed, f"{med / fmed:.2f}", same])
+    return markdown_table(head, rows)
 
 
 def bench_pruners(device, names, keeps, repeats, max_call_s, gen) -> list[str]:
     """Table 2: every pruner's step; rows slower than `max_call_s` per call are skipped."""
     batch = make_batch(device, gen)
-    rows = ["| pruner | history budget | k per frame | step median (ms) | p90 (ms) |", "|---|---|---|---|---|"]
+    rows = []
     length = 3 + (T + 1) * N + TEXT_TOKENS
     hidden = torch.randn(1, length, 256, generator=gen).to(device)
     attn = torch.rand(1, LLM_HEADS, TEXT_TOKENS, length, generator=gen).softmax(-1).to(device)
@@ -137,11 +133,11 @@ def bench_pruners(device, names, keeps, repeats, max_call_s, gen) -> list[str]:
                 step()
                 once = time.perf_counter() - once
                 if once > max_call_s:
-                    rows.append(f"| {name} | {label} | {k} | skipped ({once:.1f} s per call) | - |")
+                    rows.append([name, label, k, f"skipped ({once:.1f} s per call)", "-"])
                     continue
                 med, p90 = timed(step, repeats, device)
-                rows.append(f"| {name} | {label} | {k} | {med:.1f} | {p90:.1f} |")
-    return rows
+                rows.append([name, label, k, f"{med:.1f}", f"{p90:.1f}"])
+    return markdown_table(["pruner", "history budget", "k per frame", "step median (ms)", "p90 (ms)"], rows)
 
 
 def main() -> None:

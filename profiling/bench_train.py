@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
+from eval.analysis.markdown import markdown_table
 from eval.distributed import spawn_pool
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld
 from eval.paths import ROOT
@@ -60,9 +61,7 @@ def run(episodes: int, updates: int, seed: int = 0, image_size: int | None = Non
     rng = np.random.default_rng(seed)
     helpers = max(s[2] for s in SETTINGS.values()) - 1
     with contextlib.ExitStack() as stack:
-        pools = {
-            h: stack.enter_context(spawn_pool(helpers, helper_start, (recipe_copy(model, h),))) for h in histories
-        }
+        pools = {h: stack.enter_context(spawn_pool(helpers, helper_start, (recipe_copy(model, h),))) for h in histories}
         for step in range(updates + 1):
             batch = [items[i] for i in rng.permutation(len(items))[: int(cfg.batch_size)]]
             views = {
@@ -98,8 +97,8 @@ def recipe_copy(model, history: int):
 def table(stats: dict) -> str:
     """A markdown table: per setting, seconds per update, its ratio to one pass and the mean loss."""
     base = stats[ONE_PASS]["seconds"]
-    rows = [f"| {n} | {s['seconds']:.3f} | {s['seconds'] / base:.2f}x | {s['loss']:.4f} |" for n, s in stats.items()]
-    return "\n".join(["| LM | s / update | vs one pass | mean loss |", "|---|---|---|---|", *rows])
+    rows = [[n, f"{s['seconds']:.3f}", f"{s['seconds'] / base:.2f}x", f"{s['loss']:.4f}"] for n, s in stats.items()]
+    return "\n".join(markdown_table(["LM", "s / update", "vs one pass", "mean loss"], rows))
 
 
 def main() -> None:

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from eval.analysis.markdown import markdown_table
 from eval.envs.miniworld import MiniWorldVLN, load_miniworld
 from eval.loop import model_settings, pruner_settings
 from eval.paths import ROOT, project_path
@@ -215,8 +216,7 @@ def write_tables(rows: list[dict], out: Path, header: str) -> str:
         v = r[c]
         return "n/a" if v is None else fmt.get(c, "{}").format(v)
 
-    md = [header, "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    md += ["| " + " | ".join(cell(r, c) for c in cols) + " |" for r in rows]
+    md = [header, "", *markdown_table(cols, [[cell(r, c) for c in cols] for r in rows])]
     (out / "efficiency.md").write_text("\n".join(md) + "\n")
     with open(out / "efficiency.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)

@@ -1,4 +1,5 @@
-"""eval.analysis.failures (tools/failures.py): episode outcomes from hand-placed objects and from replayed MiniWorld runs."""
+"""eval.analysis.failures (tools/failures.py): episode outcomes from hand-placed objects and from replayed
+MiniWorld runs."""
 
 import json
 
@@ -103,7 +104,9 @@ def test_replayed_and_recorded_final_positions_give_the_same_outcomes(tmp_path, 
         (folder / "config.yaml").write_text(yaml.safe_dump({**cfg, "ratio": float(name[-3:])}))
         lines = [json.dumps({k: v for k, v in r.items() if keep or k != "final_position"}) for r in records]
         (folder / "episodes.jsonl").write_text("\n".join(lines) + "\n" + ('{"episode_id": "x' if keep else ""))
-    run_script("failures", [str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--workers", "2"])  # one folder each
+    run_script(
+        "failures", [str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--workers", "2"]
+    )  # one folder each
     captured = capsys.readouterr()
     assert captured.err.count("skipping a truncated last line") == 1  # ours_r0.9's, read once
     out = captured.out.splitlines()  # (MiniWorld may print first)

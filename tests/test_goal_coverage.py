@@ -74,7 +74,10 @@ def test_a_missing_run_folder_names_the_expected_file(tmp_path):
 def test_the_command_leaves_out_pruners_inside_the_lm_and_writes_the_table(tmp_path, capsys):
     skip_unless_miniworld_renders()
     out = tmp_path / "goal_coverage.md"
-    run_script("goal_coverage", [str(ZOO), "--episodes", "5", "--pruners", "fastv", "random", "--ratios", "0.0", "--out", str(out)])
+    run_script(
+        "goal_coverage",
+        [str(ZOO), "--episodes", "5", "--pruners", "fastv", "random", "--ratios", "0.0", "--out", str(out)],
+    )
     assert "left out (they select inside the LM): fastv" in capsys.readouterr().err
     rows = out.read_text().splitlines()[2:]
     assert rows == ["| random | 0 | start | 100.0 | 100.0 | 1 | 4.0 |"]  # episode 4's start frame: 4 goal patches

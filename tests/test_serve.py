@@ -1,5 +1,5 @@
-"""The robot server (eval.serving.app, tools/serve.py) on loopback with a real HTTP client: parity with eval/run.py, isolated sessions,
-one-line 4xx refusals, idle sessions freed, and the reference robot client."""
+"""The robot server (eval.serving.app, tools/serve.py) on loopback with a real HTTP client: parity with
+eval/run.py, isolated sessions, one-line 4xx refusals, idle sessions freed, and the reference robot client."""
 
 import base64
 import io

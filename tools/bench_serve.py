@@ -34,6 +34,7 @@ import httpx
 import numpy as np
 import torch
 
+from eval.analysis.markdown import markdown_table
 from eval.paths import ROOT
 from eval.serving.agent import StreamingAgent
 from eval.serving.app import ServerThread, build_app, build_backend, rgb_image
@@ -247,10 +248,8 @@ def main(argv: list[str] | None = None) -> None:
         f"steps {'inline on the event loop' if args.inline else 'on a worker thread'}, {args.client} client, "
         f"torch {torch.__version__} with {args.threads} thread(s), {platform.processor() or platform.machine()}\n"
     )
-    print("| " + " | ".join(c[1] for c in COLUMNS) + " |")
-    print("|" + "---|" * len(COLUMNS))
-    for row in rows:
-        print("| " + " | ".join(fmt.format(row[key]) for key, _, fmt in COLUMNS) + " |")
+    cells = [[fmt.format(row[key]) for key, _, fmt in COLUMNS] for row in rows]
+    print("\n".join(markdown_table([c[1] for c in COLUMNS], cells)))
 
 
 if __name__ == "__main__":

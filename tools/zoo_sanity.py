@@ -15,6 +15,7 @@ import argparse
 import json
 from pathlib import Path
 
+from eval.analysis.markdown import markdown_table
 from zoo.sanity import MODES, sanity
 
 
@@ -51,13 +52,12 @@ def main() -> None:
     print(
         f"{args.episodes} val_unseen {args.style} episodes, greedy decoding, success within {args.success_distance:g} m"
     )
-    print("| mode | SR (± s.e.) | SPL | OS | NE (m) | nDTW | steps |\n|---|---|---|---|---|---|---|")
-    for mode, m in res.items():
-        se = m["stderr"].get("success", float("nan"))
-        print(
-            f"| {mode} | {m['success']:.1f} ± {se:.1f} | {m['spl']:.1f} | {m['oracle_success']:.1f} | "
-            f"{m['navigation_error']:.2f} | {m['ndtw']:.1f} | {m['steps_taken']:.1f} |"
-        )
+    rows = [
+        [mode, f"{m['success']:.1f} ± {m['stderr'].get('success', float('nan')):.1f}", f"{m['spl']:.1f}"]
+        + [f"{m['oracle_success']:.1f}", f"{m['navigation_error']:.2f}", f"{m['ndtw']:.1f}", f"{m['steps_taken']:.1f}"]
+        for mode, m in res.items()
+    ]
+    print("\n".join(markdown_table(["mode", "SR (± s.e.)", "SPL", "OS", "NE (m)", "nDTW", "steps"], rows)))
     if "gap_vs_random" in res.get("oracle", {}):
         gap, se = res["oracle"]["gap_vs_random"], res["oracle"]["gap_stderr"]
         verdict = "passes" if gap >= 10 else "fails"

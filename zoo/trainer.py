@@ -62,8 +62,6 @@ class Rollout:
     view: float | None = None  # the ratio of the views the agent acted on (`rollout_views`); None: whole frames
 
 
-
-
 def rollout(env, episode, model: StreamVLN | None, beta: float, rng, cfg, search: bool, grid: int = 8) -> Rollout:
     """Run one episode, executing the teacher's action with probability `beta` (always without a
     model) and the model's otherwise; label every visited step with the teacher's next `cfg.chunk`
@@ -645,9 +643,7 @@ class TrainingRun:
             self.spent = state["report"]["minutes"]
             self.phases.update(state["report"].get("phase_minutes", {}))
             resumed = {"stage": state["stage"], "round": state["round"], "minutes": self.spent}
-            self.report.update(
-                stages=state["report"]["stages"], resumed=[*state["report"].get("resumed", []), resumed]
-            )
+            self.report.update(stages=state["report"]["stages"], resumed=[*state["report"].get("resumed", []), resumed])
 
     @contextlib.contextmanager
     def timed(self, phase: str):

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from eval.analysis.markdown import markdown_table
 from eval.envs.miniworld import MiniWorldVLN
 from models.streamvln import StreamVLN
 from pruners import LLMPruner, Pruner
@@ -93,17 +94,21 @@ def coverage(model: StreamVLN, pruner: Pruner, frames: list[tuple[str, np.ndarra
 
 def table(results: dict[tuple[str, float], dict]) -> str:
     """A markdown table: one row per pruner, ratio and frame kind (`coverage`'s entries)."""
-    lines = [
-        "| pruner | ratio | frames | goal patches kept (%) | frames keeping any (%) | count | goal patches a frame |"
+    head = [
+        "pruner",
+        "ratio",
+        "frames",
+        "goal patches kept (%)",
+        "frames keeping any (%)",
+        "count",
+        "goal patches a frame",
     ]
-    lines.append("|---|---|---|---|---|---|---|")
-    for (name, ratio), kinds in results.items():
-        for kind, m in kinds.items():
-            lines.append(
-                f"| {name} | {ratio:g} | {kind} | {m['share']:.1f} | {m['any']:.1f} | {m['frames']} | "
-                f"{m['goal_patches']:.1f} |"
-            )
-    return "\n".join(lines)
+    rows = [
+        [name, f"{ratio:g}", kind, f"{m['share']:.1f}", f"{m['any']:.1f}", m["frames"], f"{m['goal_patches']:.1f}"]
+        for (name, ratio), kinds in results.items()
+        for kind, m in kinds.items()
+    ]
+    return "\n".join(markdown_table(head, rows))
 
 
 def recorded_actions(run: Path) -> dict[str, list[int]]:

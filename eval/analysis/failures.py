@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from eval.analysis.markdown import markdown_table
 from eval.analysis.tables import display_name, load_run, method_order, read_yaml
 from eval.distributed import spawn_pool
 from eval.envs.miniworld import Landmark, MiniWorldVLN, load_miniworld
@@ -90,14 +91,12 @@ def _outcomes(task: tuple[Path, float]) -> tuple[tuple[str, float, list[str]], l
 
 def table(rows: list[tuple[str, float, list[str]]]) -> str:
     """Markdown: one row per (method, ratio, outcomes), percent of its episodes per outcome."""
-    head = "| method | ratio | episodes | " + " | ".join(OUTCOMES) + " |"
-    lines = [head, "|" + "---|" * (len(OUTCOMES) + 3)]
-    for method, ratio, found in rows:
-        shares = [100.0 * found.count(o) / max(len(found), 1) for o in OUTCOMES]
-        lines.append(
-            f"| {display_name(method)} | {ratio:g} | {len(found)} | " + " | ".join(f"{s:.1f}" for s in shares) + " |"
-        )
-    return "\n".join(lines) + "\n"
+    cells = [
+        [display_name(method), f"{ratio:g}", len(found)]
+        + [f"{100.0 * found.count(o) / max(len(found), 1):.1f}" for o in OUTCOMES]
+        for method, ratio, found in rows
+    ]
+    return "\n".join(markdown_table(["method", "ratio", "episodes", *OUTCOMES], cells)) + "\n"
 
 
 def outcome_rows(folders: list[Path], near: float, workers: int = 1) -> tuple[list, list[str]]:
@@ -124,4 +123,6 @@ def write_outputs(rows: list[tuple[str, float, list[str]]], out: str | Path) -> 
         writer.writerow(["method", "ratio", "outcome", "episodes", "percent"])
         for method, ratio, found in rows:
             for o in OUTCOMES:
-                writer.writerow([method, ratio, o, found.count(o), round(100.0 * found.count(o) / max(len(found), 1), 2)])
+                writer.writerow(
+                    [method, ratio, o, found.count(o), round(100.0 * found.count(o) / max(len(found), 1), 2)]
+                )

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import yaml
 
+from eval.analysis.markdown import markdown_table
 from eval.metrics import aggregate, standard_errors
 from eval.records import read_jsonl
 
@@ -397,20 +398,16 @@ def to_markdown(tables: list[Table], warnings: list[str], stderr: bool = False) 
     out = []
     for t in tables:
         head = ["Method"] + [f"{group_label(g)} {m}" for g in t.groups for m in METRICS]
-        out += [
-            f"## Table I: {t.dataset}",
-            "",
-            "| " + " | ".join(head) + " |",
-            "|---" + "|---:" * (len(head) - 1) + "|",
-        ]
-        for m in t.methods:
-            row = [display_name(m)]
-            row += [
+        rows = [
+            [display_name(m)]
+            + [
                 _cell(t, m, g, name, "**{}**", "\\*", "–", "±" if stderr else None)
                 for g in t.groups
                 for name in METRICS
             ]
-            out.append("| " + " | ".join(row) + " |")
+            for m in t.methods
+        ]
+        out += [f"## Table I: {t.dataset}", "", *markdown_table(head, rows, right_from=1)]
         units = ", ".join(f"{k} ({v})" for k, v in UNITS.items())
         se = " Values ± standard error of the mean over episodes." if stderr else ""
         out += ["", f"{units}; NE lower is better, the rest higher; bold: best complete pruned run per column.{se}", ""]
@@ -534,7 +531,7 @@ def paired_markdown(rows: list[dict], reference: str) -> str:
         methods = sorted({m for m, _, _ in cell}, key=method_order)
         head = ["Method"] + [f"{group_label(g)} {m}" for g in groups for m in METRICS]
         out += [f"## Paired differences to {display_name(reference)}: {dataset}", ""]
-        out += ["| " + " | ".join(head) + " |", "|---" + "|---:" * (len(head) - 1) + "|"]
+        rows = []
         for m in methods:
             row = [display_name(m)]
             for g in groups:
@@ -542,7 +539,8 @@ def paired_markdown(rows: list[dict], reference: str) -> str:
                     r = cell.get((m, g, name))
                     ok = r is not None and r["difference"] != "" and r["stderr"] != ""
                     row.append(f"{r['difference']:+.2f} ± {r['stderr']:.2f}" if ok else "–")
-            out.append("| " + " | ".join(row) + " |")
+            rows.append(row)
+        out += markdown_table(head, rows, right_from=1)
         counts = sorted({r["episodes"] for r in mine})
         both = ", ".join(map(str, counts))
         out += [
@@ -573,7 +571,10 @@ def write_outputs(collection: Collection, out: str | Path, stderr: bool = False)
 def write_paired(collection: Collection, reference: str, out: str | Path) -> dict[str, Path]:
     """`paired_<reference>.md` and `.csv` in `out`: each method minus `reference` on the same episodes."""
     out, rows = Path(out), paired_differences(collection, reference)
-    paths = {f"paired_{reference}.md": out / f"paired_{reference}.md", f"paired_{reference}.csv": out / f"paired_{reference}.csv"}
+    paths = {
+        f"paired_{reference}.md": out / f"paired_{reference}.md",
+        f"paired_{reference}.csv": out / f"paired_{reference}.csv",
+    }
     paths[f"paired_{reference}.md"].write_text(paired_markdown(rows, reference))
     with open(paths[f"paired_{reference}.csv"], "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=PAIRED_FIELDS)
