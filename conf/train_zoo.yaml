@@ -3,6 +3,8 @@ preset: zoo_miniworld
 # The defaults train the shipped agent (zoo/streamvln_zoo_miniworld/README.md): 71 min on 2 CPU cores.
 defaults:
   - logger: wandb                        # the shared group: wandb (offline) | none
+  - env: miniworld                       # the shared group: camera, signs (the stages set max_steps and
+                                         # success_distance, the model the frame size)
   - override hydra/job_logging: stdout   # progress goes to stdout; no empty train_zoo.log in `out`
   - _self_
 vision:                    # tower shape and input size over the preset's (null: the preset's; +vision.<key>=... adds others)
@@ -18,9 +20,6 @@ model:                     # backend settings over the preset's (null: the prese
   vision_window: 1         # int: tower attention within that many patch rows / columns (0: each patch alone;
                            # 1 with 2 layers: a token sees the 5 x 5 patches around it)
   num_history: 1           # memory frames a call (the preset's 4; the shipped agent's 1: ~0.7x the update time of 2)
-env:                       # MiniWorldVLN settings over its defaults (null: the env's)
-  camera_height: null      # m (the env's 1.25)
-  hfov: null               # degrees, square frames (the env's 79)
 init: null                 # a checkpoint folder to fine-tune (with the preset's backend settings); null: random init
 seed: 0
 out: zoo/streamvln_zoo_miniworld

@@ -432,6 +432,7 @@ def _recipe_file():
     cfg = OmegaConf.load("conf/train_zoo.yaml")
     del cfg["hydra"], cfg["defaults"]
     cfg.logger = OmegaConf.merge(OmegaConf.load("conf/logger/wandb.yaml"), cfg.logger)
+    cfg.env = OmegaConf.load("conf/env/miniworld.yaml")
     return cfg
 
 

@@ -580,6 +580,17 @@ def worker_count(workers: int | str) -> int:
     return workers
 
 
+STAGE_ENV = ("name", "max_steps", "success_distance", "image_size")  # the stage's and the model's, not the env group's
+
+
+def env_settings(cfg: DictConfig) -> dict:
+    """`MiniWorldVLN`'s settings from the config's `env` group (conf/env/miniworld.yaml), less those a stage
+    (`max_steps`, `success_distance`) and the model (`image_size`) decide."""
+    if cfg.env.name != "miniworld":
+        raise ValueError(f"the zoo trainer rolls out in env=miniworld, got env={cfg.env.name!r}")
+    return {k: v for k, v in OmegaConf.to_container(cfg.env, resolve=True).items() if k not in STAGE_ENV}
+
+
 def recipe_model(cfg: DictConfig, seed: int, vision: dict | None = None) -> StreamVLN:
     """A fresh model of the recipe: the preset with the config's `vision`, `llm` and `model` settings
     (and `vision` entries over those)."""
@@ -735,7 +746,7 @@ class TrainingRun:
             image_size=model.vision.config.image_size,
             success_distance=float(scfg.success_distance),
             max_steps=int(scfg.max_steps),
-            **overrides(cfg, "env"),
+            **env_settings(cfg),
         )
         workers = Workers(worker_count(cfg.workers), env, scfg, int(cfg.threads))
         episodes = load_miniworld("train", int(stage.episodes), stage.style)
