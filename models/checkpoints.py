@@ -160,10 +160,11 @@ def materialize_buffers(module: nn.Module, device: torch.device | str = "cpu") -
     checkpoints do not carry: rotary `inv_freq` and SigLIP's `position_ids`. Others raise."""
     for name, sub in module.named_modules():
         if getattr(sub, "inv_freq", None) is not None and sub.inv_freq.is_meta:
-            inv, scaling = sub.rope_init_fn(sub.config, device)
-            sub.register_buffer("inv_freq", inv, persistent=False)
-            sub.original_inv_freq = inv
-            sub.attention_scaling = scaling
+            with torch.device(device):  # the rotary module as its class builds it (transformers 4.x and 5.x)
+                fresh = type(sub)(config=sub.config)
+            for key, buffer in fresh.named_buffers(recurse=False):
+                sub.register_buffer(key, buffer, persistent=False)
+            sub.original_inv_freq, sub.attention_scaling = fresh.original_inv_freq, fresh.attention_scaling
         if getattr(sub, "position_ids", None) is not None and sub.position_ids.is_meta:
             sub.register_buffer(
                 "position_ids", torch.arange(sub.position_ids.shape[-1], device=device).expand(1, -1), persistent=False

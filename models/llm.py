@@ -17,6 +17,8 @@ from transformers.models.llama.modeling_llama import rotate_half
 
 from pruners import LLMPruner
 
+from .compat import cache_argument
+
 
 def check_llm_pruner(pruner, depth: int) -> None:
     """An in-LLM pruner must prune after a layer that has layers after it."""
@@ -137,7 +139,7 @@ class LayerwiseLM:
                 h,
                 attention_mask=_causal_mask(self.model.config, past, h.shape[1], h),
                 position_ids=pos,
-                past_key_values=cache,
+                **{cache_argument(type(layer)): cache},
                 use_cache=True,
                 position_embeddings=self.model.rotary_emb(h, pos),
             )

@@ -36,9 +36,11 @@ from .checkpoints import (
     materialize_buffers,
     read_config,
     read_safetensors,
+    remap,
     seeded,
     write_safetensors,
 )
+from .compat import RELEASED_SIGLIP_PREFIX, released_siglip_keys
 from .frames import FrameCache
 from .llm import LayerwiseLM
 from .tokenizer import build_tiny_tokenizer
@@ -258,8 +260,10 @@ class NaVILA(Backend):
             state = {
                 k: v.to(dt)
                 for k, v in read_safetensors(f"{path}/{sub}").items()
-                if not k.startswith("vision_model.head.")
+                if not k.startswith(RELEASED_SIGLIP_PREFIX + "head.")
             }  # the pooling head is unused
+            if sub == "vision_tower":
+                state = remap(state, released_siglip_keys())
             load_strict(module, state, f"{path}/{sub}", ignore_missing=ignore)
         fill_unused_norms(model, dt)
         materialize_buffers(model)
@@ -271,7 +275,10 @@ class NaVILA(Backend):
         folder = Path(folder)
         subs = {"llm": self.llm, "vision_tower": self.vision.vision_tower, "mm_projector": self.mm_projector}
         for name, module in subs.items():
-            write_safetensors({k: v.detach() for k, v in module.state_dict().items()}, folder / name, max_shard_bytes)
+            state = {k: v.detach() for k, v in module.state_dict().items()}
+            if name == "vision_tower":  # the released (transformers 4.x) key names
+                state = remap(state, [(dst, src) for src, dst in released_siglip_keys()])
+            write_safetensors(state, folder / name, max_shard_bytes)
         self.llm.config.save_pretrained(folder / "llm")
         self.vision.config.save_pretrained(folder / "vision_tower")
         projector = {"architectures": ["MultimodalProjector"], "mm_projector_type": "mlp_downsample"}

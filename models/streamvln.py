@@ -47,6 +47,7 @@ from .checkpoints import (
     seeded,
     write_safetensors,
 )
+from .compat import RELEASED_SIGLIP_PREFIX, config_value, siglip_key_prefix
 from .frames import FrameCache
 from .llm import LayerwiseLM
 from .tokenizer import build_tiny_tokenizer
@@ -107,6 +108,7 @@ PRESETS = {
 
 # released key prefix -> module prefix (StreamVLN / LLaVA-Video layout); order matters
 CHECKPOINT_PREFIXES = [
+    ("model.vision_tower.vision_tower." + RELEASED_SIGLIP_PREFIX, "vision.vision_tower." + siglip_key_prefix()),
     ("model.vision_tower.vision_tower.", "vision.vision_tower."),
     ("model.mm_projector.", "mm_projector."),
     ("model.", "llm.model."),
@@ -316,7 +318,7 @@ class StreamVLN(Backend):
         config = {
             "architectures": ["LlavaQwenForCausalLM"],
             "model_type": "llava_qwen",
-            **{k: getattr(llm, k) for k in QWEN_FIELDS},
+            **{k: config_value(llm, k) for k in QWEN_FIELDS},
             "hidden_act": "silu",
             "torch_dtype": "float32",
             "mm_vision_tower": tower or self.tower_name,

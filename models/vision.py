@@ -15,6 +15,8 @@ from PIL import Image
 from torch import Tensor, nn
 from transformers import SiglipVisionConfig, SiglipVisionModel
 
+from .compat import siglip_body
+
 
 def resize_frame(rgb: np.ndarray, size: int) -> np.ndarray:
     """Bicubic resize of the whole frame to `size x size` (no crop), uint8 `(H, W, 3)` in and out,
@@ -69,7 +71,7 @@ class SiglipTower(nn.Module):
 
     def encode(self, pixels: Tensor, attention: bool = False) -> tuple[Tensor, Tensor | None]:
         """pixels `(V, 3, S, S)` -> features `(V, N, D)` and, if asked, attention scores `(V, N)`."""
-        vm = self.vision_tower.vision_model
+        vm = siglip_body(self.vision_tower)
         h = vm.embeddings(pixels.to(vm.embeddings.patch_embedding.weight.dtype))
         mask = None
         if self.window is not None:

@@ -8,6 +8,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from models.checkpoints import seeded
+from models.compat import siglip_body
 from models.streamvln import StreamVLN
 
 
@@ -97,7 +98,7 @@ def test_vision_window_is_saved_and_absent_means_global_attention(ckpt, tmp_path
     model = StreamVLN.from_preset("zoo_miniworld", seed=0, vision={"num_hidden_layers": 1}, vision_window=1)
     model.save_pretrained(tmp_path, tower="stprune/siglip-zoo_miniworld")
     loaded = StreamVLN.from_pretrained(str(tmp_path), dtype="float32")
-    assert loaded.vision.window == 1 and len(loaded.vision.vision_tower.vision_model.encoder.layers) == 1
+    assert loaded.vision.window == 1 and len(siglip_body(loaded.vision.vision_tower).encoder.layers) == 1
     pixels = torch.rand(2, 3, 112, 112) * 2 - 1
     with torch.no_grad():
         assert torch.equal(model.vision.encode(pixels)[0], loaded.vision.encode(pixels)[0])

@@ -22,8 +22,11 @@ from eval.serving import app as serve
 from eval.serving import client as robot_client
 from eval.serving.agent import FrameError, StreamingAgent
 
-# seed 7: a tiny random StreamVLN that moves (most seeds STOP at once), ours at 0.9 keeps 72 of 729
-OVERRIDES = ["seed=7", "model.checkpoint=null", "pruner=ours", "ratio=0.9", "serve.mode=chunk", "serve.max_steps=100"]
+# the tiny preset drawn with seed 7 under transformers 4.x, saved (`tools/make_tiny_checkpoint.py ... --seed 7`): a
+# random StreamVLN that moves (most seeds STOP at once), with the same weights whichever transformers draws
+# presets; ours at 0.9 keeps 72 of 729
+TINY = "tests/fixtures/streamvln_tiny_seed7"
+OVERRIDES = ["seed=7", f"model.checkpoint={TINY}", "pruner=ours", "ratio=0.9", "serve.mode=chunk", "serve.max_steps=100"]
 
 
 def config(*overrides):
@@ -91,10 +94,10 @@ def step(client, sid, rgb) -> dict:
 def test_health_names_model_pruner_ratio_device(server):
     client, _, _ = server
     h = client.get("/health").json()
-    assert (h["status"], h["model"], h["preset"], h["pruner"], h["ratio"], h["device"]) == (
+    assert (h["status"], h["model"], h["checkpoint"], h["pruner"], h["ratio"], h["device"]) == (
         "ok",
         "streamvln",
-        "tiny",
+        TINY,
         "ours",
         0.9,
         "cpu",
