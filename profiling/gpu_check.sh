@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# One prepared GPU check (under 8 minutes on an H100; installs nothing). Run from the repository root:
+# One prepared GPU check (under 8 minutes on an H100). Run from the repository root, with the wheels that
+# profiling/gpu_wheels.sh prepared in .whl/ (installed offline into $SITE; none needed where the packages are there):
 #   OUT=/some/dir bash profiling/gpu_check.sh
 # Writes to $OUT: gpu.txt (card, versions), gpu_tests.txt (the CUDA tests), efficiency_small/ and
 # efficiency_full/ (the efficiency table on CUDA: `small` in float32, `full` with random weights in
@@ -11,8 +12,15 @@ DEVICE=${DEVICE:-cuda} SMALL=${SMALL:-small} FULL=${FULL:-full}
 LAYERS_SMALL=${LAYERS_SMALL:-[2,5,9]} LAYERS_FULL=${LAYERS_FULL:-[2,6,15]}
 mkdir -p "$OUT"
 export WANDB_MODE=disabled PYGLET_HEADLESS=true
+SITE=${SITE:-/tmp/stprune-site}
+if ls .whl/*.whl >/dev/null 2>&1; then  # the packages the image lacks (Hydra, fvcore, MiniWorld), offline
+  python -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$SITE" .whl/*.whl \
+    || { echo "installing the carried wheels failed" | tee -a "$OUT/log.txt"; exit 1; }
+fi
+export PYTHONPATH="$SITE:$PWD${PYTHONPATH:+:$PYTHONPATH}"  # the project itself is used from the checkout
 step() { echo "== $1 ($(date +%T))" | tee -a "$OUT/log.txt"; }
-run() { timeout "$1" "${@:2}" >>"$OUT/log.txt" 2>&1 || echo "   exit $? (see log.txt)" | tee -a "$OUT/log.txt"; }
+FAILED=0
+run() { timeout "$1" "${@:2}" >>"$OUT/log.txt" 2>&1 || { echo "   exit $? (see log.txt)" | tee -a "$OUT/log.txt"; FAILED=1; }; }
 
 step "card"
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
@@ -25,7 +33,9 @@ python -c "from eval.envs.miniworld import MiniWorldVLN, load_miniworld; MiniWor
 echo "frames: $FRAMES" | tee -a "$OUT/gpu.txt"
 
 step "CUDA tests"
-timeout 120 python -m pytest -q -m gpu -p no:cacheprovider >"$OUT/gpu_tests.txt" 2>&1; tail -3 "$OUT/gpu_tests.txt"
+timeout 120 python -m pytest -q -m gpu -p no:cacheprovider tests/test_dtypes.py tests/test_timers.py >"$OUT/gpu_tests.txt" 2>&1 \
+  || [ "$DEVICE" = cpu ] || FAILED=1  # on a CPU every test here skips (pytest exits 5: none ran)
+tail -3 "$OUT/gpu_tests.txt"
 
 step "efficiency table, small preset, float32"
 run 150 python profiling/run.py model.preset=$SMALL model.device=$DEVICE model.dtype=float32 \
@@ -43,6 +53,8 @@ if [ "$MEM" -ge 40 ]; then
 fi
 
 step "pruner benchmark on CUDA"
-timeout 90 python profiling/bench_pruners.py --device "$DEVICE" --repeats 20 --naive-limit-s 10 >"$OUT/bench_pruners.md" 2>>"$OUT/log.txt"
+timeout 90 python profiling/bench_pruners.py --device "$DEVICE" --repeats 20 --naive-limit-s 10 >"$OUT/bench_pruners.md" \
+  2>>"$OUT/log.txt" || FAILED=1
 cat "$OUT/bench_pruners.md"
-step "done"
+step "done (failed steps: $FAILED)"
+exit "$FAILED"
