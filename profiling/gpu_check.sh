@@ -7,9 +7,10 @@
 # bfloat16 when the card has >= 40 GiB), bench_pruners.md (the pruner benchmark on CUDA).
 set -uo pipefail
 OUT=${OUT:-outputs/gpu_check}
-# a dry run of the mechanics on a CPU: DEVICE=cpu SMALL=tiny FULL=tiny LAYERS_SMALL=[0,1,2] LAYERS_FULL=[0,1,2]
+# a dry run of the mechanics on a CPU: profiling/gpu_dry_run.sh (DEVICE=cpu, tiny presets, fewer repeats)
 DEVICE=${DEVICE:-cuda} SMALL=${SMALL:-small} FULL=${FULL:-full}
 LAYERS_SMALL=${LAYERS_SMALL:-[2,5,9]} LAYERS_FULL=${LAYERS_FULL:-[2,6,15]}
+REPEATS_SMALL=${REPEATS_SMALL:-10} REPEATS_FULL=${REPEATS_FULL:-5}  # timed steps per method (the dry run: fewer)
 mkdir -p "$OUT"
 export WANDB_MODE=disabled PYGLET_HEADLESS=true
 SITE=${SITE:-/tmp/stprune-site}
@@ -40,7 +41,7 @@ tail -3 "$OUT/gpu_tests.txt"
 step "efficiency table, small preset, float32"
 run 150 python profiling/run.py model.preset=$SMALL model.device=$DEVICE model.dtype=float32 \
   "pruners=[none,ours,sparsevlm,divprune,vispruner,fastv]" "pruner_args.sparsevlm.layers=$LAYERS_SMALL" \
-  frames=$FRAMES repeats=10 warmup=2 out_dir="$OUT/efficiency_small"
+  frames=$FRAMES repeats=$REPEATS_SMALL warmup=2 out_dir="$OUT/efficiency_small"
 cat "$OUT/efficiency_small/efficiency.md" 2>/dev/null
 
 MEM=$(python -c "import torch; print(torch.cuda.get_device_properties(0).total_memory // 2**30 if torch.cuda.is_available() else 64)")
@@ -48,7 +49,7 @@ if [ "$MEM" -ge 40 ]; then
   step "efficiency table, full preset (random weights), bfloat16"
   run 210 python profiling/run.py model.preset=$FULL model.device=$DEVICE model.dtype=bfloat16 \
     "pruners=[none,ours,sparsevlm,divprune,vispruner]" "pruner_args.sparsevlm.layers=$LAYERS_FULL" \
-    frames=$FRAMES repeats=5 warmup=1 out_dir="$OUT/efficiency_full"
+    frames=$FRAMES repeats=$REPEATS_FULL warmup=1 out_dir="$OUT/efficiency_full"
   cat "$OUT/efficiency_full/efficiency.md" 2>/dev/null
 fi
 

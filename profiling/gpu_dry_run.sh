@@ -16,7 +16,7 @@ python3 -m venv "$VENV"
   pyyaml tqdm httpx pytest typing-extensions cloudpickle tabulate portalocker
 rm -rf "$OUT"
 PATH="$VENV/bin:$PATH" OUT="$OUT" SITE="$VENV/carried" DEVICE=cpu SMALL=tiny FULL=tiny \
-  LAYERS_SMALL="[0,1,2]" LAYERS_FULL="[0,1,2]" bash profiling/gpu_check.sh
+  LAYERS_SMALL="[0,1,2]" LAYERS_FULL="[0,1,2]" REPEATS_SMALL=2 REPEATS_FULL=1 bash profiling/gpu_check.sh
 for f in gpu.txt efficiency_small/efficiency.md efficiency_full/efficiency.md bench_pruners.md; do
   [ -s "$OUT/$f" ] || { echo "missing $OUT/$f"; exit 1; }
 done
