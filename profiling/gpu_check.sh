@@ -11,6 +11,7 @@ OUT=${OUT:-outputs/gpu_check}
 DEVICE=${DEVICE:-cuda} SMALL=${SMALL:-small} FULL=${FULL:-full}
 LAYERS_SMALL=${LAYERS_SMALL:-[2,5,9]} LAYERS_FULL=${LAYERS_FULL:-[2,6,15]}
 REPEATS_SMALL=${REPEATS_SMALL:-10} REPEATS_FULL=${REPEATS_FULL:-5}  # timed steps per method (the dry run: fewer)
+BENCH_ARGS=${BENCH_ARGS:---repeats 20 --naive-limit-s 10}  # profiling/bench_pruners.py's (the dry run: one budget)
 mkdir -p "$OUT"
 export WANDB_MODE=disabled PYGLET_HEADLESS=true
 SITE=${SITE:-/tmp/stprune-site}
@@ -54,7 +55,7 @@ if [ "$MEM" -ge 40 ]; then
 fi
 
 step "pruner benchmark on CUDA"
-timeout 90 python profiling/bench_pruners.py --device "$DEVICE" --repeats 20 --naive-limit-s 10 >"$OUT/bench_pruners.md" \
+timeout 90 python profiling/bench_pruners.py --device "$DEVICE" $BENCH_ARGS >"$OUT/bench_pruners.md" \
   2>>"$OUT/log.txt" || FAILED=1
 cat "$OUT/bench_pruners.md"
 step "done (failed steps: $FAILED)"
