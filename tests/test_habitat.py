@@ -341,7 +341,7 @@ def test_missing_scene_at_reset(fake, tmp_path):
 
 
 def test_real_habitat_sim_on_an_mp3d_scene():
-    pytest.importorskip("habitat_sim", reason="habitat_sim is not installed (see the README's Habitat section)")
+    pytest.importorskip("habitat_sim", reason="habitat_sim is not installed (see docs/habitat_gpu.md)")
     env = HabitatVLN()
     episodes = [e for e in load_episodes(SAMPLE, SAMPLE_GT) if (env.scenes_dir / e.scene_id).is_file()]
     if not episodes:

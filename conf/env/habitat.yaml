@@ -1,5 +1,5 @@
 # VLN-CE in Habitat (eval/envs/habitat.py, habitat-sim 0.2.4, GPU): MP3D scenes, navmesh geodesics.
-# Pair with dataset=r2r or dataset=rxr; see the README section "Real VLN-CE evaluation (Habitat, GPU box)".
+# Pair with dataset=r2r or dataset=rxr; see docs/habitat_gpu.md.
 name: habitat
 scenes_dir: ${paths.data_dir}/scene_datasets   # holds mp3d/{scan}/{scan}.glb (+ .navmesh); relative to the repository root
 preset: ${model.name} # the evaluated model's camera: streamvln 640x480, hfov 79 | navila 512x512, hfov 90

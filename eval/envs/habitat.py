@@ -21,7 +21,7 @@ INSTALL_HINT = (
     "`git clone --branch v0.2.4 https://github.com/facebookresearch/habitat-sim && cd habitat-sim && "
     "pip install -r requirements.txt && python setup.py install --headless --bullet` "
     "(the conda package `conda install habitat-sim=0.2.4 withbullet headless -c conda-forge -c aihabitat` "
-    "exists for Python 3.9 only); see the README section 'Real VLN-CE evaluation'"
+    "exists for Python 3.9 only); see docs/habitat_gpu.md"
 )
 MP3D_HINT = (
     "get the Matterport3D scenes for Habitat (sign the MP3D terms of use at niessner.github.io/Matterport "
