@@ -14,7 +14,6 @@ at least one kept (%), and the frames counted. Prints a markdown table; `--out` 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,7 @@ import torch
 
 from eval.analysis.markdown import markdown_table
 from eval.envs.miniworld import MiniWorldVLN
+from eval.records import read_jsonl
 from models.streamvln import StreamVLN
 from pruners import LLMPruner, Pruner
 from zoo.oracle import GoalRemoved, patch_change
@@ -118,5 +118,5 @@ def recorded_actions(run: Path) -> dict[str, list[int]]:
         raise FileNotFoundError(
             f"{path} not found: --paths takes a run folder of eval/run.py (e.g. outputs/.../none_r0)"
         )
-    with open(path) as f:
-        return {r["episode_id"]: r["actions"] for r in map(json.loads, f)}
+    records, _ = read_jsonl(path)  # read-only: a truncated last line (an interrupted write) is left out
+    return {r["episode_id"]: r["actions"] for r in records}
