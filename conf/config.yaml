@@ -15,6 +15,9 @@ keep: null        # explicit kept tokens per frame (overrides ratio), e.g. 218 /
 seed: 0
 limit: null       # episodes (null: all)
 out_dir: ${paths.output_dir}
+eval:
+  workers: auto   # episodes in parallel processes: auto = one per core on a CPU (as many as memory holds), 1 on a GPU
+  threads: auto   # torch (and CPU renderer) threads per process: auto = the cores left to each; workers x threads <= cores
 
 hydra:
   run:

@@ -2,7 +2,9 @@
 entry point.
 
 Each run folder (`${pruner.name}_r${ratio}`) holds the resolved `config.yaml`, `episodes.jsonl`
-(one record per finished episode, durable) and `summary.json`. Rerunning a folder resumes it. A job
+(one record per finished episode, durable, in dataset order) and `summary.json`. Rerunning a folder resumes
+it. On a CPU, `eval.workers` spawned processes run the episodes, scene by scene, each appending to its own
+shard that the run merges at the end (or, after an interruption, when it resumes). A job
 that fails writes `failed.txt` in its folder; in a sweep the other jobs go on.
 """
 
@@ -25,7 +27,7 @@ from eval.distributed import rank_and_world, shard
 from eval.envs import build_env
 from eval.metrics import aggregate, episode_metrics
 from eval.paths import ROOT, project_path
-from eval.records import RunLog
+from eval.records import RunLog, shards_of
 from models import backend_class
 from pruners import build_pruner, list_pruners
 
@@ -142,8 +144,9 @@ def run_info(device: str) -> dict:
 
 
 def evaluate(cfg: DictConfig, out: Path) -> dict:
-    """Run (or resume) the evaluation in `out`; returns the summary. Under torchrun each rank runs its
-    shard of the episodes and rank 0 merges the records and writes the summary."""
+    """Run (or resume) the evaluation in `out`; returns the summary. On a CPU the episodes go to
+    `eval.workers` processes; under torchrun each rank runs its shard of the episodes. Either way the
+    records are merged in dataset order and one process writes the summary."""
     rank, world = rank_and_world()
     created = distributed.init(world)
     try:
@@ -154,46 +157,94 @@ def evaluate(cfg: DictConfig, out: Path) -> dict:
             torch.distributed.destroy_process_group()
 
 
+def setup(cfg: DictConfig, device: str):
+    """The agent and the environment of a run; frames at the model's input size unless the env sets one."""
+    agent = build_agent(cfg, device)
+    env_cfg = OmegaConf.to_container(cfg.env, resolve=True)
+    if "image_size" in env_cfg and env_cfg["image_size"] is None:
+        env_cfg["image_size"] = int(agent.vision.config.image_size)
+    return agent, build_env(env_cfg.pop("name"), **env_cfg), env_cfg.get("image_size")
+
+
+def checkpoint_bytes(cfg: DictConfig) -> int | None:
+    """Bytes of the model's weight files (what each worker process loads), None for a preset."""
+    checkpoint = cfg.model.get("checkpoint")
+    if not checkpoint:
+        return None
+    folder = project_path(checkpoint)
+    return sum(p.stat().st_size for p in folder.glob("*.safetensors")) or None
+
+
+def scene_chunks(episodes: list[Episode], workers: int) -> list[list[Episode]]:
+    """Consecutive episodes of one scene, at most ~1/4 of a worker's share each: a worker builds a scene once
+    per chunk, and the chunks balance the workers."""
+    cap = max(1, -(-len(episodes) // (4 * workers)))
+    chunks: list[list[Episode]] = []
+    for episode in episodes:
+        last = chunks[-1] if chunks else None
+        if last and last[-1].scene_id == episode.scene_id and len(last) < cap:
+            last.append(episode)
+        else:
+            chunks.append([episode])
+    return chunks
+
+
 def _evaluate(cfg: DictConfig, out: Path, rank: int, world: int) -> dict:
     out.mkdir(parents=True, exist_ok=True)
-    if rank == 0:
-        OmegaConf.save(cfg, out / "config.yaml", resolve=True)
-    torch.manual_seed(cfg.seed)
     episodes = load_dataset(cfg.dataset)
     if cfg.limit is not None:
         episodes = episodes[: int(cfg.limit)]
+    order = [e.episode_id for e in episodes]
     device = str(cfg.model.device)
     if world > 1 and device == "cuda":
         device = f"cuda:{os.environ.get('LOCAL_RANK', rank)}"
-    agent = build_agent(cfg, device)
-    env_cfg = OmegaConf.to_container(cfg.env, resolve=True)
-    if "image_size" in env_cfg and env_cfg["image_size"] is None:  # frames at the model's input size
-        env_cfg["image_size"] = int(agent.vision.config.image_size)
-    env = build_env(env_cfg.pop("name"), **env_cfg)
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world))
+    workers, threads = distributed.thread_plan(
+        cfg.eval.workers, cfg.eval.threads, device, local_world, checkpoint_bytes(cfg)
+    )
+    distributed.set_threads(threads)
+    if rank == 0:
+        OmegaConf.save(cfg, out / "config.yaml", resolve=True)
+    if world == 1 and shards_of(out):  # what an interrupted parallel run left
+        distributed.merge_shards(out, order)
+    torch.manual_seed(cfg.seed)
     log = RunLog(out) if world == 1 else RunLog(out, name=f"episodes.rank{rank}.jsonl")
     done = log.done_ids() | (RunLog(out).done_ids() if world > 1 else set())
+    pending = [e for e in shard(episodes, rank, world) if e.episode_id not in done]
+    chunks = scene_chunks(pending, workers)
+    workers = min(workers, max(len(chunks), 1))
+    agent, env, image_size = setup(cfg, device)
     info = {"pruner": cfg.pruner.name, "ratio": cfg.ratio, "model": cfg.model.name, "dataset": cfg.dataset.name}
-    info.update(run_info(device), world_size=world, image_size=env_cfg.get("image_size"))  # as rendered
+    info.update(run_info(device), world_size=world, workers=workers, threads=threads, image_size=image_size)
     logger = make_logger(cfg, out, info) if rank == 0 else None
     try:
         from tqdm import tqdm
 
-        bar = tqdm(shard(episodes, rank, world), desc=f"{cfg.pruner.name} r{cfg.ratio}", unit="ep", disable=rank > 0)
-        for episode in bar:
-            if episode.episode_id in done:
-                continue
-            record = run_episode(agent, env, episode)
-            log.append(record)
-            sr = 100 * np.mean([r["success"] for r in log.records])
-            spl = 100 * np.mean([r["spl"] for r in log.records])
+        total = len(shard(episodes, rank, world))
+        desc = f"{cfg.pruner.name} r{cfg.ratio}"
+        bar = tqdm(total=total, initial=total - len(pending), desc=desc, unit="ep", disable=rank > 0)
+        records = list(log.records)
+        if workers == 1:
+            finished = ([run_episode(agent, env, e)] for e in pending)
+        else:
+            del agent, env  # each worker builds its own
+            finished = _parallel(cfg, device, workers, out, chunks)
+        for batch in finished:
+            for record in batch:
+                if workers == 1:
+                    log.append(record)
+                records.append(record)
+                bar.update(1)
+                if logger is not None:
+                    logger.log(_scalars(record))
+            sr, spl = (100 * np.mean([r[k] for r in records]) for k in ("success", "spl"))
             bar.set_postfix(SR=f"{sr:.1f}", SPL=f"{spl:.1f}")
-            if logger is not None:
-                logger.log(_scalars(record))
+        bar.close()
         distributed.barrier()
         if rank > 0:
             return {**aggregate(log.records), **info}
-        if world > 1:
-            log = distributed.merge_shards(out, [e.episode_id for e in episodes])
+        if world > 1 or shards_of(out):
+            log = distributed.merge_shards(out, order)
         summary = log.write_summary(**info)
         if logger is not None:
             _log_results(logger, log.records, summary)
@@ -201,6 +252,34 @@ def _evaluate(cfg: DictConfig, out: Path, rank: int, world: int) -> dict:
     finally:
         if logger is not None:
             logger.finish()
+
+
+def _parallel(cfg: DictConfig, device: str, workers: int, out: Path, chunks: list[list[Episode]]):
+    """The records of `chunks`, a chunk at a time as `workers` spawned processes (one thread each, the run's
+    agent and env each) finish them; every worker also appends its records to its own shard in `out`."""
+    settings = OmegaConf.to_container(cfg, resolve=True)
+    threads = torch.get_num_threads()
+    with distributed.spawn_pool(workers, _worker_start, (settings, device, threads, str(out))) as pool:
+        yield from pool.imap_unordered(_worker_run, chunks)
+
+
+_WORKER: dict = {}
+
+
+def _worker_start(settings: dict, device: str, threads: int, out: str) -> None:
+    distributed.set_threads(threads)
+    cfg = OmegaConf.create(settings)
+    torch.manual_seed(cfg.seed)
+    agent, env, _ = setup(cfg, device)
+    _WORKER.update(agent=agent, env=env, log=RunLog(out, name=f"episodes.worker{os.getpid()}.jsonl"))
+
+
+def _worker_run(chunk: list[Episode]) -> list[dict]:
+    records = []
+    for episode in chunk:
+        records.append(run_episode(_WORKER["agent"], _WORKER["env"], episode))
+        _WORKER["log"].append(records[-1])
+    return records
 
 
 def _scalars(record: dict) -> dict:

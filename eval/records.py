@@ -30,6 +30,14 @@ def read_jsonl(path: Path) -> tuple[list[dict], int | None]:
     return records, None
 
 
+SHARDS = "episodes.*.jsonl"  # a worker's or torchrun rank's records, before `eval.distributed.merge_shards`
+
+
+def shards_of(folder: Path) -> list[Path]:
+    """The shards (`episodes.<name>.jsonl`) in a run folder, by name."""
+    return sorted(Path(folder).glob(SHARDS))
+
+
 class RunLog:
     def __init__(self, folder: str | Path, name: str = "episodes.jsonl"):
         self.folder = Path(folder)

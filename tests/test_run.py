@@ -2,8 +2,10 @@
 
 import json
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +13,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from eval.datasets import load_dataset
+from eval.episode import Episode
 from eval.loop import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,6 +29,7 @@ def config(*overrides):
                 "dataset=r2r_sample",
                 "logger=none",
                 "model.checkpoint=null",
+                "eval.workers=1",
                 *overrides,
             ],
         )
@@ -235,3 +239,83 @@ def test_the_source_commit_comes_from_git_or_from_an_archive_export(tmp_path):
     assert source_commit(tmp_path) == "unknown"
     (tmp_path / ".git_archival.txt").write_text("node: " + "ab12" * 10 + "\n")
     assert source_commit(tmp_path) == "ab12" * 10
+
+
+def _records(folder: Path) -> list[dict]:
+    """A run's episode records without the wall-clock latencies."""
+    lines = (folder / "episodes.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(x).items() if k != "latency_ms"} for x in lines]
+
+
+@pytest.mark.slow
+def test_parallel_workers_give_the_sequential_records_on_the_main_job(tmp_path):
+    from rendering import skip_unless_miniworld_renders
+
+    from eval import distributed
+
+    skip_unless_miniworld_renders()
+    main = ["dataset=miniworld_goal", "env=miniworld", "model.checkpoint=zoo/streamvln_zoo_miniworld", "limit=7"]
+    alone = evaluate(config(*main), tmp_path / "one")
+    both = evaluate(config(*main, "eval.workers=2"), tmp_path / "two")
+    assert _records(tmp_path / "two") == _records(tmp_path / "one")  # in dataset order, action for action
+    cores = distributed.cpu_cores()
+    assert (alone["workers"], alone["threads"], both["workers"], both["threads"]) == (1, cores, 2, max(cores // 2, 1))
+    assert both["spl"] == alone["spl"] and both["episodes"] == 7
+    assert not list((tmp_path / "two").glob("episodes.*.jsonl"))  # the workers' shards are merged
+
+
+@pytest.mark.slow
+def test_a_killed_parallel_run_resumes_to_the_sequential_records(tmp_path):
+    settings = ["limit=6", "model.max_new_tokens=2", "env.max_steps=40"]
+    evaluate(config(*settings), tmp_path / "one")
+    cmd = [sys.executable, str(ROOT / "eval" / "run.py"), "env=kinematic", "dataset=r2r_sample", "logger=none"]
+    cmd += ["model.checkpoint=null", *settings, "eval.workers=2", f"out_dir={tmp_path / 'two'}"]
+    run = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    folder, deadline = tmp_path / "two" / "ours_r0.9", time.time() + 300
+    while time.time() < deadline and not any(p.read_text().strip() for p in folder.glob("episodes.*.jsonl")):
+        time.sleep(0.2)
+    run.send_signal(signal.SIGTERM)
+    assert run.wait(timeout=60) != 0
+    shards = list(folder.glob("episodes.*.jsonl"))
+    assert shards and not (folder / "summary.json").exists()
+    assert 1 <= sum(len(p.read_text().splitlines()) for p in shards) < 6
+    res = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert _records(folder) == _records(tmp_path / "one")
+    assert json.loads((folder / "summary.json").read_text())["episodes"] == 6
+
+
+@pytest.mark.parametrize(
+    "workers, threads, match",
+    [(0, "auto", "eval.workers must be an int >= 1 or 'auto', got 0"), ("2", 1, "eval.workers"), (2, 2, "exceeds")],
+)
+def test_worker_and_thread_counts_are_checked(workers, threads, match, monkeypatch):
+    from eval import distributed
+
+    monkeypatch.setattr(distributed, "cpu_cores", lambda: 2)
+    with pytest.raises(ValueError, match=match):
+        distributed.thread_plan(workers, threads)
+
+
+def test_the_thread_plan_never_oversubscribes(monkeypatch):
+    from eval import distributed
+
+    monkeypatch.setattr(distributed, "cpu_cores", lambda: 8)
+    monkeypatch.setattr(distributed, "available_memory", lambda: 10 * 2**30)
+    assert distributed.thread_plan("auto", "auto") == (8, 1)
+    assert distributed.thread_plan(2, "auto") == (2, 4)
+    assert distributed.thread_plan("auto", "auto", worker_bytes=2 * 2**30) == (2, 4)  # 2 copies of 2 x 2 GiB fit
+    assert distributed.thread_plan("auto", "auto", device="cuda") == (1, 8)
+    assert distributed.thread_plan("auto", "auto", local_world=4) == (1, 2)  # torchrun: 4 ranks share 8 cores
+    with pytest.raises(ValueError, match="one process per device"):
+        distributed.thread_plan(2, 1, device="cuda")
+
+
+def test_scene_chunks_keep_a_scene_together_and_balance_the_workers():
+    from eval.loop import scene_chunks
+
+    eps = [Episode(str(i), str(i), f"s{i // 4}", "go", [0, 0, 0], [0, 0, 0, 1], [0, 0, 0], [[0, 0, 0]]) for i in range(12)]
+    chunks = scene_chunks(eps, workers=1)  # at most 3 a chunk
+    assert [[e.episode_id for e in c] for c in chunks] == [["0", "1", "2"], ["3"], ["4", "5", "6"], ["7"],
+                                                           ["8", "9", "10"], ["11"]]  # fmt: skip
+    assert len(scene_chunks(eps, workers=8)) == 12

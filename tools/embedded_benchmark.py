@@ -42,7 +42,7 @@ def recipe() -> tuple[list[str], list[float], dict]:
 def evaluations(args) -> list[tuple[str, list[str]]]:
     """(run name, command) of every evaluation run: unpruned first, then each pruner at each ratio."""
     base = [sys.executable, "eval/run.py", f"+experiment={EXPERIMENT}", f"model.checkpoint={args.checkpoint}"]
-    base += [f"dataset.count={args.episodes}", f"out_dir={args.runs}"]
+    base += [f"dataset.count={args.episodes}", f"out_dir={args.runs}", "eval.workers=1", "eval.threads=1"]
     runs = [("none_r0", [*base, "pruner=none", "ratio=0"])]
     for pruner in args.pruners:
         runs += [(f"{pruner}_r{r}", [*base, f"pruner={pruner}", f"ratio={r}"]) for r in args.ratios]
@@ -119,10 +119,9 @@ def main(argv: list[str] | None = None) -> int:
         for name, command in [*runs, *steps]:
             print(f"{name}: {' '.join(command)}")
         return 0
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": os.environ.get("WANDB_MODE", "disabled")}
-    with ThreadPoolExecutor(args.jobs) as pool:  # the runs are processes; threads only wait on them
+    env = {**os.environ, "WANDB_MODE": os.environ.get("WANDB_MODE", "disabled")}
+    with ThreadPoolExecutor(args.jobs) as pool:  # the runs are processes (one thread each); threads only wait
         codes = list(pool.map(lambda job: run(*job, args.runs / "logs" / f"{job[0]}.log", env), runs))
-    env = {**os.environ, "WANDB_MODE": env["WANDB_MODE"]}  # the measurements use the machine's threads
     codes += [run(name, command, args.runs / "logs" / f"{name}.log", env) for name, command in steps]
     return int(any(codes))
 

@@ -3,7 +3,7 @@
 The command line is `tools/collect.py`.
 
 Reads every run folder written by `eval/run.py` (`config.yaml`, `episodes.jsonl` or its
-`episodes.rank*.jsonl` shards, `summary.json`, maybe `failed.txt`) under the given paths, read-only.
+`episodes.<name>.jsonl` shards, `summary.json`, maybe `failed.txt`) under the given paths, read-only.
 Rows are methods (unpruned first, then SparseVLM, DivPrune, VisPruner, ours, the rest by name),
 column groups are pruning ratios, metrics SR / SPL / OS / nDTW (x100) and NE (m); the best value of
 each column among the complete pruned runs is bold. A run without `summary.json` (or with a stale one)
@@ -29,7 +29,7 @@ import yaml
 
 from eval.analysis.markdown import markdown_table
 from eval.metrics import aggregate, standard_errors
-from eval.records import read_jsonl
+from eval.records import SHARDS, read_jsonl, shards_of
 
 METRICS = {"SR": "success", "SPL": "spl", "OS": "oracle_success", "NE": "navigation_error", "nDTW": "ndtw"}
 LOWER_IS_BETTER = {"NE"}
@@ -126,14 +126,14 @@ def display_name(method: str) -> str:
 
 
 def episode_files(folder: Path) -> list[Path]:
-    """`episodes.jsonl` (if present) and any rank shards `episodes.rank*.jsonl`."""
+    """`episodes.jsonl` (if present) and any shards `episodes.<name>.jsonl` (workers, torchrun ranks)."""
     merged = folder / "episodes.jsonl"
-    return ([merged] if merged.exists() else []) + sorted(folder.glob("episodes.rank*.jsonl"))
+    return ([merged] if merged.exists() else []) + shards_of(folder)
 
 
 def read_episodes(folder: Path, warnings: list[str]) -> list[dict]:
-    """Episode records of a run folder, read-only: `episodes.jsonl` first, then any rank shards
-    (`episodes.rank*.jsonl`, an unmerged distributed run), one record per episode id. A truncated
+    """Episode records of a run folder, read-only: `episodes.jsonl` first, then any shards
+    (`episodes.<name>.jsonl`, an unmerged parallel or distributed run), one record per episode id. A truncated
     last line (an interrupted write) is skipped with a warning."""
     records, seen = [], set()
     for path in episode_files(folder):
@@ -210,10 +210,10 @@ def load_run(folder: str | Path, warnings: list[str]) -> Run:
 
 def find_run_folders(path: Path) -> list[Path]:
     """`path` itself if it is a run folder, else every run folder below it (Hydra's `.hydra` skipped)."""
-    if any((path / f).exists() for f in RUN_FILES) or any(path.glob("episodes.rank*.jsonl")):
+    if any((path / f).exists() for f in RUN_FILES) or any(path.glob(SHARDS)):
         return [path]
     found = set()
-    for name in (*RUN_FILES, "episodes.rank*.jsonl"):
+    for name in (*RUN_FILES, SHARDS):
         found.update(p.parent for p in path.rglob(name) if ".hydra" not in p.relative_to(path).parts)
     return sorted(found)
 
