@@ -65,7 +65,9 @@ def build_agent(cfg: DictConfig, device: str | None = None):
 
 def run_episode(agent, env, episode: Episode) -> dict:
     """Roll out one episode; returns its record (ids, instruction, metrics, final position, steps,
-    tokens, latency). Distances to the goal are geodesic where the env has `geodesic(p)`."""
+    tokens, latency). Distances to the goal are geodesic where the env has `geodesic(p)`. Frames after the
+    first are deferred (`VLNEnv.step`): the env renders the ones the agent reads, during its `act`, whose
+    latency then includes them."""
     obs = env.reset(episode)
     agent.reset(episode.instruction)
     positions, actions, latency, kept, kept_history = [env.position.copy()], [], [], [], []
@@ -77,7 +79,7 @@ def run_episode(agent, env, episode: Episode) -> dict:
         call = agent.last_call
         kept.append(len(call.kept_current or []) or None if call else None)
         kept_history.append(len(call.kept_history or []) or None if call else None)
-        obs = env.step(action)
+        obs = env.step(action, deferred=True)
         positions.append(env.position.copy())
     metrics = episode_metrics(
         np.stack(positions),

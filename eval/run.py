@@ -4,7 +4,8 @@
     python eval/run.py -m pruner=ours,vispruner,divprune,sparsevlm ratio=0.7,0.8,0.9
     python eval/run.py +experiment=embedded_table1 -m
 
-Runs `eval.loop.evaluate` in the run folder; a job that fails writes `failed.txt` there and, in a sweep,
+Runs `eval.loop.evaluate` in the run folder and prints its SR and SPL, next to the unpruned and random rows
+of the same agent and episodes where `results/` holds them; a job that fails writes `failed.txt` there and, in a sweep,
 the other jobs go on.
 """
 
@@ -18,6 +19,8 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from eval.analysis.reference import comparison
+from eval.distributed import rank_and_world
 from eval.loop import evaluate
 from eval.paths import ROOT
 
@@ -28,6 +31,8 @@ def main(cfg: DictConfig) -> None:
     try:
         summary = evaluate(cfg, out)
         print(f"{out}: SR {summary.get('success', 0):.1f} SPL {summary.get('spl', 0):.1f}")
+        if rank_and_world()[0] == 0:
+            print("\n".join(comparison(cfg, summary, out)))
     except Exception:
         (out / "failed.txt").write_text(traceback.format_exc())
         if HydraConfig.get().mode.name != "MULTIRUN":

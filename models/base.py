@@ -14,7 +14,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 import torch
@@ -115,8 +115,9 @@ class Backend(nn.Module, abc.ABC):
         self.pruner.reset()
         self.last_call: CallRecord | None = None
 
-    def act(self, rgb: np.ndarray) -> int:
-        """Observe one RGB frame `(H, W, 3)` uint8 and return the next action id."""
+    def act(self, rgb: np.ndarray | Callable[[], np.ndarray]) -> int:
+        """Observe one RGB frame `(H, W, 3)` uint8 (or a zero-argument callable that renders it when the model
+        first reads it, `FrameCache.add`) and return the next action id."""
         self.frames.add(rgb)
         if not self.queue:
             start = time.perf_counter()

@@ -21,15 +21,16 @@ class FrameTokens:
 
 
 class FrameCache:
-    """Holds an episode's frames (resized uint8, lossless w.r.t. the preprocessing) and the
-    features of those already encoded; `tokens(indices)` encodes only the missing ones, in one batch."""
+    """Holds an episode's frames (resized uint8, lossless w.r.t. the preprocessing, or a callable that renders
+    one when first needed) and the features of those already encoded; `tokens(indices)` encodes only the
+    missing ones, in one batch."""
 
     def __init__(self, encode: Callable[[Tensor], tuple[Tensor, Tensor | None]], image_size: int):
         self.encode, self.image_size = encode, image_size
         self.clear()
 
     def clear(self) -> None:
-        self.frames: list[np.ndarray] = []
+        self.frames: list[np.ndarray | Callable[[], np.ndarray]] = []
         self.encoded: dict[int, tuple[Tensor, Tensor | None]] = {}
 
     def require_attention(self) -> None:
@@ -39,10 +40,17 @@ class FrameCache:
     def __len__(self) -> int:
         return len(self.frames)
 
-    def add(self, rgb: np.ndarray) -> int:
-        """Store a frame; returns its index."""
-        self.frames.append(resize_frame(rgb, self.image_size))
+    def add(self, rgb: np.ndarray | Callable[[], np.ndarray]) -> int:
+        """Store a frame `(H, W, 3)` uint8, or a zero-argument callable that returns one when the frame is
+        first read (a frame the model never reads is never rendered); returns its index."""
+        self.frames.append(rgb if callable(rgb) else resize_frame(rgb, self.image_size))
         return len(self.frames) - 1
+
+    def frame(self, i: int) -> np.ndarray:
+        """Frame `i`, resized (rendered now if it was deferred)."""
+        if callable(self.frames[i]):
+            self.frames[i] = resize_frame(self.frames[i](), self.image_size)
+        return self.frames[i]
 
     def tokens(self, indices: list[int]) -> FrameTokens:
         if not indices or min(indices) < 0 or max(indices) >= len(self.frames):
@@ -50,7 +58,7 @@ class FrameCache:
         missing = sorted(set(indices) - set(self.encoded))
         if missing:
             with torch.no_grad():
-                feats, att = self.encode(to_pixels([self.frames[i] for i in missing]))
+                feats, att = self.encode(to_pixels([self.frame(i) for i in missing]))
             for row, i in enumerate(missing):
                 self.encoded[i] = (feats[row], None if att is None else att[row])
         feats = torch.stack([self.encoded[i][0] for i in indices])

@@ -358,8 +358,8 @@ class StreamVLN(Backend):
         super().reset(instruction)
         self.win = Window()
 
-    def act(self, rgb: np.ndarray) -> int:
-        """Observe one RGB frame `(H, W, 3)` uint8 and return the next action id."""
+    def act(self, rgb) -> int:
+        """Observe one RGB frame (see `Backend.act`) and return the next action id."""
         action = super().act(rgb)
         if self.step_id % self.window_size == 0:
             self.win = Window()

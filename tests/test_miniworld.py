@@ -92,6 +92,26 @@ def test_one_world_serves_every_house_and_renders_as_a_fresh_one():
     assert np.array_equal(env.reset(episodes[3]), fresh) and not np.array_equal(fresh, first)
 
 
+def test_a_deferred_frame_renders_the_pixels_of_its_step_and_only_within_its_episode():
+    from eval.envs.miniworld import MiniWorldVLN
+
+    skip_unless_miniworld_renders()
+    env = MiniWorldVLN(image_size=32)
+    episodes = load_miniworld("val_unseen", 4)
+    env.reset(episodes[0])
+    eager, deferred = [], []
+    for action in [1, 2, 1, 1, 3, 1]:
+        deferred.append(env.step(action, deferred=True))
+        eager.append(env.observe())
+    position = env.position
+    assert all(np.array_equal(d(), e) for d, e in zip(reversed(deferred), reversed(eager)))  # any order, any time
+    assert np.array_equal(env.position, position) and np.array_equal(env.observe(), eager[-1])  # pose put back
+    assert len({e.tobytes() for e in eager}) == 4  # two forward steps meet a wall
+    env.reset(episodes[3])
+    with pytest.raises(RuntimeError, match="after its episode ended"):
+        deferred[0]()
+
+
 def test_the_camera_is_set_on_every_episode_and_checked():
     from eval.envs.miniworld import MiniWorldVLN
 

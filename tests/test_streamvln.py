@@ -197,6 +197,23 @@ def test_each_frame_is_encoded_once_per_episode():
     assert set(range(8)) <= set(m.frames.encoded) or not windows  # the step-8 window read frames 0..7
 
 
+def test_deferred_frames_give_the_same_actions_and_render_only_the_frames_read():
+    def chunked(m):  # a call every 4 steps, as a trained agent's
+        call = m.call
+        m.call = lambda: (call() + [1, 1, 1, 1])[:4]
+        return m
+
+    eager = run(chunked(tiny(seed=4)), 25)
+    m, rendered = chunked(tiny(seed=4)), []
+    m.reset(INSTR)
+
+    def deferred(i, frame):
+        return lambda: (rendered.append(i), frame)[1]
+
+    assert [m.act(deferred(i, f)) for i, f in enumerate(frames(25))] == eager
+    assert sorted(rendered) == sorted(m.frames.encoded) and len(rendered) < 25  # each read frame rendered once
+
+
 def test_post_projector_pruning_selects_on_projected_tokens():
     m = tiny(seed=5, pruner=build_pruner("divprune", ratio=0.9), prune_at="post_projector")
     run(m, 1)

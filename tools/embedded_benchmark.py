@@ -24,8 +24,10 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import yaml
 from hydra import compose, initialize_config_dir
 
+from eval.analysis import reference
 from eval.paths import ROOT
 
 EXPERIMENT = "embedded_table1"
@@ -37,6 +39,18 @@ def recipe() -> tuple[list[str], list[float], dict]:
         cfg = compose("config", overrides=[f"+experiment={EXPERIMENT}"], return_hydra_config=True)
     params = cfg.hydra.sweeper.params
     return params.pruner.split(","), [float(r) for r in str(params.ratio).split(",")], dict(cfg.in_llm)
+
+
+def write_recipe(args) -> Path:
+    """`recipe.yaml` in `--out`: the resolved model, env and dataset settings of the runs, by which a later run
+    of the same agent on the same episodes finds these tables (`eval.analysis.reference`)."""
+    overrides = [f"+experiment={EXPERIMENT}", f"model.checkpoint={args.checkpoint}", f"dataset.count={args.episodes}"]
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "recipe.yaml"
+    path.write_text(yaml.safe_dump(reference.recipe(cfg), sort_keys=False))
+    return path
 
 
 def evaluations(args) -> list[tuple[str, list[str]]]:
@@ -119,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, command in [*runs, *steps]:
             print(f"{name}: {' '.join(command)}")
         return 0
+    write_recipe(args)
     env = {**os.environ, "WANDB_MODE": os.environ.get("WANDB_MODE", "disabled")}
     with ThreadPoolExecutor(args.jobs) as pool:  # the runs are processes (one thread each); threads only wait
         codes = list(pool.map(lambda job: run(*job, args.runs / "logs" / f"{job[0]}.log", env), runs))

@@ -121,7 +121,7 @@ def kept_masks(model: StreamVLN, frames: list[np.ndarray], pruners: list[str], r
 
 def draw(model: StreamVLN, history: list[int], masks: dict, out: str | Path, title: str = "", dpi: int = DPI) -> Path:
     """One PNG: a row per pruner, a column per memory frame plus the current frame."""
-    frames = [model.frames.frames[i] for i in [*history, len(model.frames) - 1]]
+    frames = [model.frames.frame(i) for i in [*history, len(model.frames) - 1]]
     grid = model.grid
     patch = model.frames.image_size // grid
     rows, cols = len(masks), len(frames)

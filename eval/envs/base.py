@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 
@@ -40,9 +41,17 @@ class VLNEnv:
     def done(self) -> bool:
         return self.stop_called or self.steps >= self.max_steps
 
-    def step(self, action: int) -> np.ndarray:
+    def step(self, action: int, deferred: bool = False) -> np.ndarray | Callable[[], np.ndarray]:
+        """Take `action`; returns the new frame or, with `deferred`, a zero-argument callable that returns it
+        (an env that can render a past view, such as MiniWorld, then renders only the frames a model reads;
+        the others render now)."""
         self._advance(action)
-        return self.observe()
+        return self.view() if deferred else self.observe()
+
+    def view(self) -> Callable[[], np.ndarray]:
+        """The current frame as a zero-argument callable; this env renders it now."""
+        frame = self.observe()
+        return lambda: frame
 
     def replay(self, episode: Episode, actions: list[int]) -> np.ndarray:
         """Start `episode` and take `actions` as `step` does, up to the first STOP or the step limit, without

@@ -30,6 +30,7 @@ class MiniWorldVLN(VLNEnv):
 
     world = None
     seed = None
+    started = 0  # episodes started: a deferred frame belongs to one
 
     def __init__(self, *args, signs: bool = True, camera_height: float = 1.25, hfov: float = 79.0, **kwargs):
         super().__init__(*args, **kwargs)
@@ -54,6 +55,7 @@ class MiniWorldVLN(VLNEnv):
         seed = int(episode.scene_id.rsplit("_", 1)[-1])
         if seed != self.seed:
             self._build(seed)
+        self.started += 1
         self.goal = np.asarray(episode.goal, dtype=np.float64)
         self.field = self.grid.distance_field(self.goal[0], self.goal[2])
         self.expert_field = self.expert_grid.distance_field(self.goal[0], self.goal[2])
@@ -89,6 +91,24 @@ class MiniWorldVLN(VLNEnv):
 
     def observe(self) -> np.ndarray:
         return self.world.render_obs()
+
+    def view(self):
+        """The current frame as a zero-argument callable that renders it from this pose when called, as long
+        as the episode lasts (the world is static, so the pixels are those `observe` gives now)."""
+        pos, direction, started = np.array(self.world.agent.pos), float(self.world.agent.dir), self.started
+
+        def render() -> np.ndarray:
+            if self.started != started:
+                raise RuntimeError("a deferred MiniWorld frame is rendered after its episode ended")
+            agent = self.world.agent
+            now = agent.pos, agent.dir
+            agent.pos, agent.dir = pos, direction
+            try:
+                return self.observe()
+            finally:
+                agent.pos, agent.dir = now
+
+        return render
 
     def expert_action(self, stop: float = 1.0) -> int:
         """The shortest-path follower's next action, STOP within `stop` m (see `expert_step`)."""
