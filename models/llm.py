@@ -130,18 +130,22 @@ class LayerwiseLM:
             pruner.prepare_llm(embeds, visual_index, num_frames)
             n_text = n - int(visual_index[-1]) - 1  # the text after the visual tokens is never pruned
         renumber = pruner is not None and pruner.renumber_positions  # decode too: per-layer cache length
+        rope, mask, key = None, None, None  # RoPE and the causal mask, shared by layers of one length and past
         for idx, layer in enumerate(self.layers):
             past = cache.get_seq_length(idx)
             if renumber:
                 pos = torch.arange(past, past + h.shape[1], device=h.device)[None]
+            if key != (past, h.shape[1]) or renumber:
+                key = (past, h.shape[1])
+                rope, mask = self.model.rotary_emb(h, pos), _causal_mask(self.model.config, past, h.shape[1], h)
             h_in = h
             h = layer(
                 h,
-                attention_mask=_causal_mask(self.model.config, past, h.shape[1], h),
+                attention_mask=mask,
                 position_ids=pos,
                 **{cache_argument(type(layer)): cache},
                 use_cache=True,
-                position_embeddings=self.model.rotary_emb(h, pos),
+                position_embeddings=rope,
             )
             if active and idx in pruner.llm_layers:
                 rows = torch.arange(h.shape[1] - n_text, h.shape[1], device=h.device)
@@ -151,6 +155,7 @@ class LayerwiseLM:
                     attn = self._text_attention(layer, idx, h_in, cache, pos, rows, past)
                 out = pruner.prune_in_llm(idx, attn, h, visual_index)
                 h, pos, visual_index = _apply_prune(h, pos, visual_index, out.keep[0], out.extra, n_text)
+                key = None  # new positions
         return self.lm.lm_head(self.model.norm(h[:, -1]))
 
 
