@@ -107,7 +107,7 @@ def main() -> None:
             name = setup + (", busy" if busy else "")
             overrides = [*SETUPS[setup], f"dataset.count={args.episodes}"]
             results.append((name, run_job(trees[setup], overrides, work / f"run{i}", busy)))
-            print(f"{name}: {results[-1]['wall']:.0f} s", file=sys.stderr, flush=True)
+            print(f"{name}: {results[-1][1]['wall']:.0f} s", file=sys.stderr, flush=True)
         print(table(results))
     finally:
         if args.baseline:
