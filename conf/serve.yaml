@@ -15,6 +15,10 @@ serve:
   image_size: null      # [H, W] every frame must have; null: the session's first frame fixes it
   model_thread: true    # run steps off the event loop (/health answers during one); false: inline, one thread hop less
   log_level: info
+  token: ${oc.env:STPRUNE_TOKEN,null}  # every request but a bare GET /health needs "Authorization: Bearer <token>";
+                        # null: a random one per start, printed once (never off)
+  allowed_hosts: []     # Host names accepted besides loopback and `host` (with a wildcard `host` and none named: any)
+  allowed_origins: []   # browser origins allowed to call the server (none: every cross-origin request gets 403)
 
 hydra:
   run:

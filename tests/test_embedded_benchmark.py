@@ -2,6 +2,7 @@ import csv
 import json
 
 import pytest
+import yaml
 from rendering import skip_unless_miniworld_renders
 from scripts import script
 
@@ -77,11 +78,14 @@ def test_the_benchmark_writes_every_table_and_figure(tmp_path):
     assert {(r["method"], r["ratio"]) for r in rows} >= {("none", "0.0"), ("ours", "0.9")}
     for name in ("table1.md", "failures.md", "efficiency.csv", "fig1a_spl_vs_ratio.png", "fig1b_fps_vs_spl.png"):
         assert (out / name).stat().st_size > 0, name
+    recipe = yaml.safe_load((out / "recipe.yaml").read_text())
+    assert (recipe["model"]["checkpoint"], recipe["dataset"]["count"], recipe["env"]["max_steps"]) == (
+        "zoo/streamvln_zoo_miniworld", 1, 120)  # fmt: skip
     records = (runs / "ours_r0.9" / "episodes.jsonl").read_text().splitlines()
     assert len(records) == 1 and json.loads(records[0])["episode_id"]
     assert (runs / "logs" / "ours_r0.9.log").exists() and (runs / "logs" / "efficiency.log").exists()
     assert {p.name for p in out.iterdir()} == {
         f"{stem}.{ext}" for stem in ("table1", "failures", "efficiency") for ext in ("md", "csv", "tex")
-    } - {"failures.tex"} | {"goal_coverage.md"} | {
+    } - {"failures.tex"} | {"goal_coverage.md", "recipe.yaml"} | {
         f"fig1{x}.{ext}" for x in ("a_spl_vs_ratio", "b_fps_vs_spl") for ext in ("png", "pdf")
     }

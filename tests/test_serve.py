@@ -26,7 +26,10 @@ from eval.serving.agent import FrameError, StreamingAgent
 # random StreamVLN that moves (most seeds STOP at once), with the same weights whichever transformers draws
 # presets; ours at 0.9 keeps 72 of 729
 TINY = "tests/fixtures/streamvln_tiny_seed7"
-OVERRIDES = ["seed=7", f"model.checkpoint={TINY}", "pruner=ours", "ratio=0.9", "serve.mode=chunk", "serve.max_steps=100"]
+TOKEN = "test-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+OVERRIDES = ["seed=7", f"model.checkpoint={TINY}", "pruner=ours", "ratio=0.9", "serve.mode=chunk", "serve.max_steps=100",
+             f"serve.token={TOKEN}"]  # fmt: skip
 
 
 def config(*overrides):
@@ -65,7 +68,7 @@ def one_thread():
 def server():
     cfg = config()
     app, _ = serve.build_app(cfg)
-    with serve.ServerThread(app) as url, httpx.Client(base_url=url, timeout=30) as client:
+    with serve.ServerThread(app) as url, httpx.Client(base_url=url, timeout=30, headers=AUTH) as client:
         yield client, cfg, app.state.sessions
 
 
@@ -73,9 +76,9 @@ def server():
 def strict_server(server):
     """Same model, tight limits: 2 steps per session, 2 sessions, 0.3 s idle timeout, 0.5 MB bodies."""
     _, _, sessions = server
-    options = serve.ServeOptions(mode="chunk", idle_timeout_s=0.3, max_sessions=2, max_steps=2, max_body_mb=0.5)
+    options = serve.ServeOptions(mode="chunk", idle_timeout_s=0.3, max_sessions=2, max_steps=2, max_body_mb=0.5, token=TOKEN)
     app = serve.create_app(sessions.backend, options, {"model": "streamvln"})
-    with serve.ServerThread(app) as url, httpx.Client(base_url=url, timeout=30) as client:
+    with serve.ServerThread(app) as url, httpx.Client(base_url=url, timeout=30, headers=AUTH) as client:
         yield client
 
 
@@ -115,7 +118,7 @@ def test_miniworld_episode_through_server_equals_run_episode(server):
     record = run_episode(build_agent(cfg), env, episode)
     robot = robot_client.EnvRobot(env, episode)
     out = robot_client.drive(
-        str(client.base_url), episode.instruction, robot, mode="step", prefetch=0, echo=lambda *a: None
+        str(client.base_url), episode.instruction, robot, mode="step", prefetch=0, echo=lambda *a: None, token=TOKEN
     )
     assert len(record["actions"]) == 40 and record["actions"][:7] == [2] * 6 + [1]  # crosses the 32-step window
     assert out["actions"] == record["actions"]
@@ -259,8 +262,8 @@ def test_bad_requests_get_a_one_line_4xx_and_the_server_keeps_answering(server, 
     r = strict.post(f"/sessions/{sid}/step", content=png(rgb), headers=raw)
     assert r.status_code == 409 and f"session {sid} is over after 2 steps" in r.json()["detail"]
     _, _, sessions = server
-    full = serve.create_app(sessions.backend, serve.ServeOptions(max_sessions=2), {"model": "streamvln"})
-    with serve.ServerThread(full) as url, httpx.Client(base_url=url, timeout=30) as limited:
+    full = serve.create_app(sessions.backend, serve.ServeOptions(max_sessions=2, token=TOKEN), {"model": "streamvln"})
+    with serve.ServerThread(full) as url, httpx.Client(base_url=url, timeout=30, headers=AUTH) as limited:
         for _ in range(2):  # no idle expiry here (the strict server frees sessions after 0.3 s)
             new_session(limited)
         r = limited.post("/sessions", json={"instruction": "go"})
@@ -307,14 +310,16 @@ def test_client_streams_a_folder_with_the_next_request_in_flight(server, tmp_pat
     text = "Go down the hallway and stop at the door."
     lines = []
     robot = robot_client.FolderRobot(tmp_path)
-    out = robot_client.drive(str(client.base_url), text, robot, mode="chunk", prefetch=1, echo=lines.append)
+    out = robot_client.drive(str(client.base_url), text, robot, mode="chunk", prefetch=1, echo=lines.append, token=TOKEN)
     alone, _ = run_alone(cfg, text, "chunk", stream)
     n = len(out["responses"])
     assert [summary(r) for r in out["responses"]] == alone[:n] and n == min(len(alone), len(stream))
     assert out["actions"] == robot.executed == [a for r in out["responses"] for a in r["actions"]]
     assert len(lines) == n + 1 and lines[0].startswith("request    1  rtt") and "p90" in lines[-1]
     with pytest.raises(RuntimeError, match="POST /sessions: HTTP 422: mode must be one of chunk, step"):
-        robot_client.drive(str(client.base_url), text, robot_client.FolderRobot(tmp_path), mode="fly")
+        robot_client.drive(str(client.base_url), text, robot_client.FolderRobot(tmp_path), mode="fly", token=TOKEN)
+    with pytest.raises(RuntimeError, match="POST /sessions: HTTP 401: missing or wrong token"):
+        robot_client.drive(str(client.base_url), text, robot_client.FolderRobot(tmp_path), token="not-the-token")
 
 
 def test_serve_options_name_the_bad_value():
@@ -348,8 +353,8 @@ def test_streaming_agent_names_the_bad_argument(server):
 
 def test_inline_steps_equal_worker_thread_steps(server):
     client, _, sessions = server
-    app = serve.create_app(sessions.backend, serve.ServeOptions(model_thread=False), {"model": "streamvln"})
-    with serve.ServerThread(app) as url, httpx.Client(base_url=url, timeout=30) as inline:
+    app = serve.create_app(sessions.backend, serve.ServeOptions(model_thread=False, token=TOKEN), {"model": "streamvln"})
+    with serve.ServerThread(app) as url, httpx.Client(base_url=url, timeout=30, headers=AUTH) as inline:
         a, b = new_session(client), new_session(inline)
         for rgb in frames(3, 5):
             threaded, direct = step(client, a, rgb), step(inline, b, rgb)
@@ -373,4 +378,65 @@ def test_bench_serve_runs_both_clients_and_checks_actions(client, capsys):
     row = next(line for line in out.splitlines() if line.startswith("| none |"))
     assert f"{client} client" in out and len(row.split("|")) == 13
     with pytest.raises(ValueError, match="client must be"):
-        bench_serve.Client("http://127.0.0.1:1", "curl")
+        bench_serve.Client("http://127.0.0.1:1", "curl", TOKEN)
+
+
+def test_without_the_token_from_a_foreign_host_or_origin_nothing_changes(server):
+    client, _, sessions = server
+    sid = new_session(client)
+    step(client, sid, frames(1, 3)[0])
+    before = sessions.items[sid].agent.steps
+    url = str(client.base_url)
+    refusals = [
+        ({}, 401, "missing or wrong token"),
+        ({"Authorization": "Bearer wrong-token-0123456789"}, 401, "missing or wrong token"),
+        ({"Authorization": f"Basic {TOKEN}"}, 401, "missing or wrong token"),
+        ({**AUTH, "Host": "evil.example:8000"}, 403, "Host 'evil.example' is not allowed"),
+        ({**AUTH, "Origin": "https://evil.example"}, 403, "cross-origin requests are refused"),
+        ({**AUTH, "Origin": "null"}, 403, "cross-origin requests are refused"),
+    ]
+    count = len(sessions)
+    with httpx.Client(base_url=url, timeout=30) as bare:
+        for headers, status, detail in refusals:
+            for method, path, body in [("POST", "/sessions", b'{"instruction": "go"}'),
+                                       ("POST", f"/sessions/{sid}/step", png(frames(1, 4)[0])),
+                                       ("DELETE", f"/sessions/{sid}", None), ("OPTIONS", "/sessions", None)]:  # fmt: skip
+                r = bare.request(method, path, content=body, headers=headers)
+                assert (r.status_code, detail in r.json()["detail"]) == (status, True), (headers, path)
+                assert "access-control-allow-origin" not in r.headers
+            assert (r.headers.get("www-authenticate") == "Bearer") == (status == 401)
+        assert bare.get("/health").json() == {"status": "ok"}  # liveness only, nothing disclosed
+        assert bare.get("/health", headers={"Host": "evil.example"}).status_code == 403
+    assert len(sessions) == count and sessions.items[sid].agent.steps == before  # not stepped, not deleted
+    assert client.get("/health").json()["sessions"] == count  # with the token: the details
+
+
+def test_hosts_origins_and_tokens_the_operator_allows():
+    from eval.serving.app import Guard, host_name
+
+    assert [host_name(h) for h in ["127.0.0.1:8000", "[::1]:8000", "LocalHost", "::1", "robot.lan"]] == [
+        "127.0.0.1", "::1", "localhost", "::1", "robot.lan"]  # fmt: skip
+
+    def refusal(options, **headers):
+        scope = {"method": "GET", "path": "/sessions", "headers": [(k.encode(), v.encode()) for k, v in headers.items()]}
+        return Guard(None, TOKEN, options).refusal(scope)
+
+    lan = serve.ServeOptions(host="0.0.0.0", token=TOKEN)
+    assert refusal(lan, host="10.0.0.7:8000", authorization=f"Bearer {TOKEN}") is None  # any name, still the token
+    assert refusal(lan, host="10.0.0.7:8000")[0] == 401
+    named = serve.ServeOptions(host="0.0.0.0", token=TOKEN, allowed_hosts=["Robot.lan"], allowed_origins=["https://ops.lan/"])
+    assert refusal(named, host="robot.lan:8000", authorization=f"Bearer {TOKEN}") is None
+    assert refusal(named, host="10.0.0.7")[0] == 403
+    assert refusal(named, host="robot.lan", origin="https://ops.lan", authorization=f"Bearer {TOKEN}") is None
+    for bad in ["short", "with a space 0123456789", "ünïcode-0123456789"]:
+        with pytest.raises(ValueError, match="at least 16 printable ASCII characters"):
+            serve.ServeOptions(token=bad)
+    with pytest.raises(ValueError, match="serve.allowed_hosts must be a list"):
+        serve.ServeOptions(allowed_hosts="robot.lan")
+
+
+def test_a_server_without_a_configured_token_makes_a_random_one(server):
+    _, _, sessions = server
+    a = serve.create_app(sessions.backend, serve.ServeOptions())
+    b = serve.create_app(sessions.backend, serve.ServeOptions())
+    assert len(a.state.token) >= 32 and a.state.token != b.state.token

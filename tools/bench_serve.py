@@ -24,6 +24,7 @@ import http.client
 import json
 import os
 import platform
+import secrets
 import socket
 import subprocess
 import sys
@@ -80,10 +81,10 @@ def config(overrides: list[str]):
 class Client:
     """One keep-alive connection to the server: `request(method, path, body, content_type) -> JSON`."""
 
-    def __init__(self, url: str, kind: str):
+    def __init__(self, url: str, kind: str, token: str):
         if kind not in ("stdlib", "httpx"):
             raise ValueError(f"client must be 'stdlib' or 'httpx', got {kind!r}")
-        self.kind = kind
+        self.kind, self.auth = kind, {"Authorization": f"Bearer {token}"}
         if kind == "httpx":
             self.conn = httpx.Client(base_url=url, timeout=120)
         else:
@@ -93,7 +94,7 @@ class Client:
     def request(self, method: str, path: str, body: bytes | dict | None = None, content_type: str = "") -> dict:
         if isinstance(body, dict):
             body, content_type = json.dumps(body).encode(), "application/json"
-        headers = {"content-type": content_type} if content_type else {}
+        headers = {**self.auth, **({"content-type": content_type} if content_type else {})}
         if self.kind == "httpx":
             resp = self.conn.request(method, path, content=body, headers=headers)
             status, data = resp.status_code, resp.content
@@ -141,9 +142,9 @@ def lockstep_pass(backend, client: Client, frames: list[np.ndarray], bodies: lis
 
 
 @contextmanager
-def server_process(overrides: list[str], threads: int):
-    """`python tools/serve.py <overrides>` in its own process (as deployed) on a free loopback port,
-    `OMP_NUM_THREADS=threads`; yields its URL once /health answers."""
+def server_process(overrides: list[str], threads: int, token: str):
+    """`python tools/serve.py <overrides>` in its own process (as deployed) on a free loopback port, with
+    `eval.threads=threads` and `STPRUNE_TOKEN=token`; yields its URL once /health answers."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
@@ -153,8 +154,9 @@ def server_process(overrides: list[str], threads: int):
         *overrides,
         f"serve.port={port}",
         "serve.log_level=warning",
+        f"eval.threads={threads}",
     ]
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    env = {**os.environ, "STPRUNE_TOKEN": token}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL)
     url, deadline = f"http://127.0.0.1:{port}", time.monotonic() + 120
     try:
@@ -178,10 +180,11 @@ def bench(pruner: str, args, frames: list[np.ndarray], bodies: list[bytes]) -> d
     cfg = config(overrides(pruner, args))
     if args.in_process:
         app, _ = build_app(cfg)
-        backend, server = app.state.sessions.backend, ServerThread(app)
+        backend, server, token = app.state.sessions.backend, ServerThread(app), app.state.token
     else:
-        backend, server = build_backend(cfg), server_process(overrides(pruner, args), args.threads)
-    with server as url, Client(url, args.client) as client:
+        token = secrets.token_urlsafe(24)
+        backend, server = build_backend(cfg), server_process(overrides(pruner, args), args.threads, token)
+    with server as url, Client(url, args.client, token) as client:
         lockstep_pass(backend, client, frames[: args.warmup], bodies[: args.warmup], 0)
         rows = np.concatenate([lockstep_pass(backend, client, frames, bodies, r) for r in range(args.repeats)])
     direct, rtt, server_ms, agent_ms = rows.T

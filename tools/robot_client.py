@@ -2,7 +2,8 @@
 caller's (motor) thread while an inference thread has the next request in flight, and prints the
 latency of every request.
 
-    python tools/serve.py &                                                     # the server
+    python tools/serve.py &                                                     # the server: prints a token
+    export STPRUNE_TOKEN=...                                                    # that token (or --token)
     python tools/robot_client.py --env miniworld --episode 3                    # an embedded-env episode
     python tools/robot_client.py --frames recorded/ --instruction "Walk to the door and stop."
 
@@ -12,6 +13,7 @@ The library behind it (what it computes, reads and writes): `eval.serving.client
 from __future__ import annotations
 
 import argparse
+import os
 
 from eval.serving.client import EnvRobot, FolderRobot, drive
 
@@ -19,6 +21,7 @@ from eval.serving.client import EnvRobot, FolderRobot, drive
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--url", default="http://127.0.0.1:8000")
+    p.add_argument("--token", default=os.environ.get("STPRUNE_TOKEN"), help="the server's token (default: $STPRUNE_TOKEN)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--frames", help="folder of PNG / JPEG frames, streamed in name order")
     src.add_argument("--env", choices=["miniworld"], help="embedded environment (its episode gives the instruction)")
@@ -33,6 +36,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--format", choices=["png", "jpeg"], default="png")
     p.add_argument("--max-requests", type=int, default=1000)
     args = p.parse_args(argv)
+    if not args.token:
+        p.error("--token or STPRUNE_TOKEN is needed: the token tools/serve.py printed when it started")
     if args.frames:
         if not args.instruction:
             p.error("--frames needs --instruction")
@@ -46,7 +51,8 @@ def main(argv: list[str] | None = None) -> None:
         robot = EnvRobot(env, episodes[args.episode])
         instruction = args.instruction or robot.episode.instruction
     print(f"instruction: {instruction}")
-    drive(args.url, instruction, robot, args.mode, args.prefetch, args.action_s, args.format, args.max_requests)
+    drive(args.url, instruction, robot, args.mode, args.prefetch, args.action_s, args.format, args.max_requests,
+          token=args.token)  # fmt: skip
     if isinstance(robot, EnvRobot):
         m = robot.metrics()
         print(f"success {m['success']:.0f}  distance to goal {m['navigation_error']:.2f} m  steps {m['steps_taken']}")

@@ -9,7 +9,13 @@ The config is `conf/serve.yaml`: every group and key of `eval/run.py`'s `conf/co
                                   application/octet-stream) or JSON {"image": base64, "depth": base64
                                   PNG, "pose": 4 x 4} -> {"actions", "action_names", "latency_ms", ...}
     DELETE /sessions/{id}
-    GET    /health                model, pruner, ratio, device, sessions
+    GET    /health                {"status": "ok"}; with the token also model, pruner, ratio, device, sessions
+
+Only the operator's clients can drive the robot (as Jupyter and other local servers guard themselves): every
+request needs `Authorization: Bearer <token>` (`serve.token`, else `STPRUNE_TOKEN`, else a random one per
+start, printed once; compared in constant time) except the bare liveness `GET /health`; a Host header other
+than loopback, the bind address or `serve.allowed_hosts` gets 403 (DNS rebinding), and so does any browser
+`Origin` not in `serve.allowed_origins` (none by default; no CORS headers are ever sent).
 
 Actions are VLN-CE ids (0 STOP, 1 FORWARD 0.25 m, 2 LEFT 15 deg, 3 RIGHT 15 deg). All sessions share
 the model; its use is serialised by one lock and each session swaps its own episode state in
@@ -32,6 +38,7 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 import uvicorn
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
@@ -41,6 +48,9 @@ from starlette.concurrency import run_in_threadpool
 from eval.serving.agent import MAX_SIDE, MODES, FrameError, StreamingAgent
 
 log = logging.getLogger("stprune.serve")
+MIN_TOKEN = 16
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+WILDCARD = ("0.0.0.0", "::", "")
 RAW_TYPES = ("image/png", "image/jpeg", "image/jpg", "application/octet-stream")
 
 
@@ -58,6 +68,9 @@ class ServeOptions:
     image_size: tuple[int, int] | None = None
     model_thread: bool = True
     log_level: str = "info"
+    token: str | None = None  # None: a random one per start (`create_app`)
+    allowed_hosts: tuple[str, ...] = ()
+    allowed_origins: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -72,6 +85,20 @@ class ServeOptions:
             if len(size) != 2 or not all(1 <= s <= MAX_SIDE for s in size):
                 raise ValueError(f"serve.image_size must be null or [H, W] in [1, {MAX_SIDE}], got {self.image_size}")
             self.image_size = size
+        token = self.token
+        if token is not None and not (
+            isinstance(token, str) and len(token) >= MIN_TOKEN and token.isascii() and token.isprintable()
+            and " " not in token
+        ):  # fmt: skip
+            raise ValueError(
+                f"serve.token (or STPRUNE_TOKEN) must be at least {MIN_TOKEN} printable ASCII characters without "
+                f"spaces, or null for a random one"
+            )
+        for name in ("allowed_hosts", "allowed_origins"):
+            values = getattr(self, name)
+            if isinstance(values, str) or not all(isinstance(v, str) and v for v in values):
+                raise ValueError(f"serve.{name} must be a list of non-empty strings, got {values!r}")
+            setattr(self, name, tuple(v.lower().rstrip("/") for v in values))
 
 
 class HTTPError(Exception):
@@ -149,6 +176,53 @@ def json_object(body: bytes, example: str) -> dict:
     return data
 
 
+def host_name(header: str) -> str:
+    """The name in a Host header, without the port (`[::1]:8000` -> `::1`), lower case."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[1 : header.find("]")] if "]" in header else header
+    return header.rsplit(":", 1)[0] if header.count(":") == 1 else header
+
+
+def authorized(headers, token: bytes) -> bool:
+    """Whether the `Authorization: Bearer <token>` header of `headers` carries `token` (constant-time comparison)."""
+    scheme, _, given = headers.get("authorization", "").partition(" ")
+    return scheme.lower() == "bearer" and secrets.compare_digest(given.strip().encode("latin-1"), token)
+
+
+class Guard:
+    """ASGI middleware in front of the app: the Host allow-list (none when bound to a wildcard address and no
+    `allowed_hosts` are named: the network then reaches it under any name), no browser Origin but the allowed
+    ones, and the bearer token on every request but the bare liveness `GET /health`. A refused request never
+    reaches the app, so it changes no session."""
+
+    def __init__(self, app, token: str, options: ServeOptions):
+        self.app, self.token = app, token.encode()
+        names = set(LOOPBACK) | set(options.allowed_hosts) | {options.host.lower()}
+        self.hosts = None if options.host in WILDCARD and not options.allowed_hosts else names
+        self.origins = set(options.allowed_origins)
+
+    def refusal(self, scope) -> tuple[int, str] | None:
+        headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope["headers"]}
+        host = host_name(headers.get("host", ""))
+        if self.hosts is not None and host not in self.hosts:
+            return 403, f"Host {host!r} is not allowed (serve.allowed_hosts; loopback and serve.host always are)"
+        origin = headers.get("origin")
+        if origin is not None and origin.lower().rstrip("/") not in self.origins:
+            return 403, f"cross-origin requests are refused (Origin {origin!r:.80}; serve.allowed_origins)"
+        if not authorized(headers, self.token) and not (scope["method"] == "GET" and scope["path"] == "/health"):
+            return 401, "missing or wrong token: send Authorization: Bearer <token> (printed by tools/serve.py)"
+        return None
+
+    async def __call__(self, scope, receive, send):
+        refused = self.refusal(scope) if scope["type"] == "http" else None
+        if refused is None:
+            return await self.app(scope, receive, send)
+        status, detail = refused
+        extra = {"WWW-Authenticate": "Bearer"} if status == 401 else {}
+        await JSONResponse({"detail": detail}, status_code=status, headers=extra)(scope, receive, send)
+
+
 class Session:
     def __init__(self, agent: StreamingAgent):
         self.agent, self.last_used, self.busy = agent, time.monotonic(), 0
@@ -218,8 +292,10 @@ class Sessions:
 
 
 def create_app(backend, options: ServeOptions, info: dict | None = None):
-    """The FastAPI app serving `backend` (one model for all sessions); `info` goes into /health."""
+    """The FastAPI app serving `backend` (one model for all sessions) behind `Guard`; `info` goes into /health
+    (for holders of the token, `app.state.token`: `options.token`, or a random one)."""
     sessions = Sessions(backend, options)
+    token = options.token or secrets.token_urlsafe(32)
     started = time.monotonic()
     max_body = int(options.max_body_mb * 2**20)
 
@@ -235,7 +311,8 @@ def create_app(backend, options: ServeOptions, info: dict | None = None):
         task.cancel()
 
     app = FastAPI(title="stprune navigation server", lifespan=lifespan)
-    app.state.sessions = sessions
+    app.state.sessions, app.state.token = sessions, token
+    app.add_middleware(Guard, token=token, options=options)
 
     @app.exception_handler(HTTPError)
     async def refused(request: Request, err: HTTPError):
@@ -254,11 +331,14 @@ def create_app(backend, options: ServeOptions, info: dict | None = None):
         return b"".join(chunks)
 
     @app.get("/health")
-    async def health():
+    async def health(request: Request):
+        if not authorized(request.headers, token.encode()):
+            return {"status": "ok"}  # liveness only: the details need the token
         return {
             "status": "ok",
             **(info or {}),
             "device": str(backend.device),
+            "threads": torch.get_num_threads(),
             "mode": options.mode,
             "sessions": len(sessions),
             "uptime_s": round(time.monotonic() - started, 1),
@@ -333,8 +413,6 @@ def describe(cfg: DictConfig) -> dict:
 
 def build_backend(cfg: DictConfig):
     """The model of a composed config, seeded as `eval/run.py` seeds it (same seed, same weights)."""
-    import torch
-
     from eval.loop import build_agent
 
     torch.manual_seed(cfg.seed)

@@ -114,13 +114,16 @@ def drive(
     max_requests: int = 1000,
     timeout_s: float = 60.0,
     echo=print,
+    token: str | None = None,
 ) -> dict:
-    """Run one session: returns the executed actions and the per-request responses (with `rtt_ms`)."""
+    """Run one session (`token`: the server's, sent as `Authorization: Bearer`): returns the executed actions
+    and the per-request responses (with `rtt_ms`)."""
     if prefetch < 0 or action_s < 0 or max_requests < 1:
         raise ValueError(
             f"prefetch and action_s must be >= 0, max_requests >= 1; got {prefetch}, {action_s}, {max_requests}"
         )
-    client = httpx.Client(base_url=url, timeout=timeout_s)
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    client = httpx.Client(base_url=url, timeout=timeout_s, headers=headers)
     body = {"instruction": instruction, **({"mode": mode} if mode else {})}
     r = client.post("/sessions", json=body)
     if r.status_code != 201:
