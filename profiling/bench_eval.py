@@ -69,7 +69,7 @@ def run(
     built = {p: build_pruner(p, ratio=ratio) for p in pruners}
     cls = backend_class(model_name)
     if checkpoint:
-        model = cls.from_pretrained(str(project_path(checkpoint)), pruner=built[pruners[0]])
+        model = cls.from_pretrained(str(project_path(checkpoint)), pruner=built[pruners[0]], dtype="float32")
     else:
         model = cls.from_preset(preset, pruner=built[pruners[0]])
     variants = {(p if len(frames) == 1 else f"{p}, {f} frames"): (p, f) for p in pruners for f in frames}
@@ -115,7 +115,8 @@ def table(stats: dict) -> str:
     for name, t in stats.items():
         total = t["act"] + t["render"]
         inside = t.get("render_in_act", 0.0)
-        parts = {**t, "render": t["render"] + inside, "other": t["act"] - inside - t["vision"] - t["pruner"] - t["llm"]}
+        parts = {k: t.get(k, 0.0) for k in ("vision", "pruner", "llm")}
+        parts.update(render=t["render"] + inside, other=t["act"] - inside - sum(parts.values()))
         cells = [f"{1e3 * parts[k] / t['steps']:.2f} ({100 * parts[k] / total:.0f} %)" for k in PARTS]
         rendered = t.get("rendered", t["steps"] + t["episodes"]) / t["steps"]
         rows.append(
@@ -131,7 +132,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", default="streamvln", choices=list_backends())
     ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--checkpoint", help="a checkpoint folder (instead of the preset), e.g. zoo/streamvln_zoo_miniworld")
+    ap.add_argument("--checkpoint", help="a checkpoint folder (instead of the preset; float32), e.g. zoo/streamvln_zoo_miniworld")
     ap.add_argument("--frames", nargs="+", default=["deferred"], choices=FRAMES, help="frame modes, alternated")
     ap.add_argument("--max-steps", type=int, default=500, help="env step limit")
     ap.add_argument("--threads", type=int, default=1, help="torch and renderer threads (as each eval worker)")
