@@ -56,7 +56,8 @@ class Observed:
             self.teacher = self._teacher()
         return obs
 
-    def step(self, action):
+    def step(self, action, deferred: bool = False):
+        """`VLNEnv.step`; the frame is rendered now, deferred or not (this wrapper looks at every frame)."""
         if self.steps is not None:
             self.teacher.observe()
             self.steps.append((self.goal, self.teacher.action(), int(action)))
