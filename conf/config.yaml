@@ -13,7 +13,8 @@ defaults:
 ratio: 0.9        # fraction of visual tokens removed, in [0, 1)
 keep: null        # explicit kept tokens per frame (overrides ratio), e.g. 218 / 146 / 72
 seed: 0
-limit: null       # episodes (null: all)
+limit: null       # the first N episodes (null: all)
+start_over: false # true: discard the run folder's records first (a resume under other settings is refused)
 out_dir: ${paths.output_dir}
 eval:
   workers: auto   # episodes in parallel processes: auto = one per core on a CPU (as many as memory holds), 1 on a GPU

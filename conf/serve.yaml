@@ -12,6 +12,7 @@ serve:
   max_sessions: 16
   max_steps: 500        # actions per session (VLN-CE's limit)
   max_body_mb: 16
+  max_instruction_chars: 10000  # longer instructions get 422 (one would hold the shared model for its whole prefill)
   image_size: null      # [H, W] every frame must have; null: the session's first frame fixes it
   model_thread: true    # run steps off the event loop (/health answers during one); false: inline, one thread hop less
   log_level: info

@@ -68,8 +68,11 @@ def run_episode(agent, env, episode: Episode) -> dict:
     tokens, latency). Distances to the goal are geodesic where the env has `geodesic(p)`. Frames after the
     first are deferred (`VLNEnv.step`): the env renders the ones the agent reads, during its `act`, whose
     latency then includes them."""
+    try:
+        agent.reset(episode.instruction)
+    except ValueError as err:
+        raise ValueError(f"episode {episode.episode_id}: {err}") from None
     obs = env.reset(episode)
-    agent.reset(episode.instruction)
     positions, actions, latency, kept, kept_history = [env.position.copy()], [], [], [], []
     while not env.done:
         start = time.perf_counter()
@@ -191,11 +194,53 @@ def scene_chunks(episodes: list[Episode], workers: int) -> list[list[Episode]]:
     return chunks
 
 
+RESULT_KEYS = ("model", "pruner", "ratio", "keep", "seed", "dataset", "env")  # what decides an episode's record
+
+
+def changed_settings(saved: dict, current: dict, prefix: str = "") -> list[str]:
+    """`key: saved -> current` for every setting of `RESULT_KEYS` (nested keys dotted) that differs."""
+    out = []
+    for key in sorted(set(saved) | set(current)):
+        if not prefix and key not in RESULT_KEYS:
+            continue
+        a, b, name = saved.get(key, "<unset>"), current.get(key, "<unset>"), f"{prefix}{key}"
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += changed_settings(a, b, f"{name}.")
+        elif a != b:
+            out.append(f"{name}: {a!r} -> {b!r}")
+    return out
+
+
+def check_resume(cfg: DictConfig, out: Path, remove: bool = True) -> None:
+    """Refuse to resume `out` under settings that change results (`RESULT_KEYS`): its records would mix two
+    experiments in one summary. `start_over=true` removes (with `remove`) the folder's records and summary."""
+    records = [out / "episodes.jsonl", out / "summary.json", *shards_of(out)]
+    if cfg.get("start_over"):
+        for path in records if remove else []:
+            path.unlink(missing_ok=True)
+        return
+    saved_path = out / "config.yaml"
+    if not saved_path.exists() or not any(p.exists() for p in records):
+        return
+    saved = OmegaConf.to_container(OmegaConf.load(saved_path), resolve=False)
+    changed = changed_settings(saved, OmegaConf.to_container(cfg, resolve=True))
+    if changed:
+        raise ValueError(
+            f"{out} holds episodes of another configuration ({'; '.join(changed[:6])}"
+            f"{'; ...' if len(changed) > 6 else ''}); use another out_dir, or start_over=true to discard them"
+        )
+
+
 def _evaluate(cfg: DictConfig, out: Path, rank: int, world: int) -> dict:
+    limit = cfg.limit
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
+        raise ValueError(f"limit must be null (every episode) or an int >= 1, got {limit!r}")
     out.mkdir(parents=True, exist_ok=True)
+    check_resume(cfg, out, remove=rank == 0)
+    distributed.barrier()  # rank 0 has removed what start_over discards
     episodes = load_dataset(cfg.dataset)
-    if cfg.limit is not None:
-        episodes = episodes[: int(cfg.limit)]
+    if limit is not None:
+        episodes = episodes[:limit]
     order = [e.episode_id for e in episodes]
     device = str(cfg.model.device)
     if world > 1 and device == "cuda":

@@ -12,30 +12,45 @@ from pathlib import Path
 from .metrics import aggregate
 
 
-def read_jsonl(path: Path) -> tuple[list[dict], int | None]:
+def read_jsonl(path: Path, required: tuple[str, ...] = ()) -> tuple[list[dict], int | None]:
     """The records of a JSON-lines file and, when its last line is truncated (an interrupted write), the byte
-    length of the complete lines before it (else None). Invalid JSON before the last line raises, naming the
-    file and the line."""
+    length of the complete lines before it (else None). Invalid JSON before the last line, or a line that is not
+    a JSON object with every `required` key, raises, naming the file and the line."""
     lines = path.read_bytes().split(b"\n")
     records, good = [], 0
     for i, line in enumerate(lines):
         if line.strip():
             try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError:
+                record = json.loads(line)
+            except (json.JSONDecodeError, UnicodeDecodeError):
                 if any(x.strip() for x in lines[i + 1 :]):
-                    raise ValueError(f"{path}: line {i + 1} is not valid JSON (and is not the last line)")
+                    raise ValueError(f"{path}: line {i + 1} is not valid JSON (and is not the last line)") from None
                 return records, good
+            missing = [k for k in required if k not in record] if isinstance(record, dict) else None
+            if missing is None or missing:
+                what = f"a JSON {_json_type(record)}" if missing is None else f"missing {', '.join(missing)}"
+                raise ValueError(
+                    f"{path}: line {i + 1} is not an episode record ({what}; a record is a JSON object with "
+                    f"{', '.join(required)}); remove the line or start over (start_over=true)"
+                )
+            records.append(record)
         good += len(line) + 1
     return records, None
 
 
+RECORD_KEYS = ("episode_id", "success", "spl")  # what every episode record holds (the loop reads these)
 SHARDS = "episodes.*.jsonl"  # a worker's or torchrun rank's records, before `eval.distributed.merge_shards`
 
 
 def shards_of(folder: Path) -> list[Path]:
     """The shards (`episodes.<name>.jsonl`) in a run folder, by name."""
     return sorted(Path(folder).glob(SHARDS))
+
+
+def _json_type(value) -> str:
+    if value is None or isinstance(value, bool):
+        return "null" if value is None else "boolean"
+    return {list: "array", str: "string", int: "number", float: "number"}.get(type(value), type(value).__name__)
 
 
 class RunLog:
@@ -48,7 +63,7 @@ class RunLog:
     def _load(self) -> list[dict]:
         if not self.path.exists():
             return []
-        records, truncated = read_jsonl(self.path)
+        records, truncated = read_jsonl(self.path, RECORD_KEYS)
         if truncated is not None:
             warnings.warn(f"{self.path}: dropping a truncated last line (an interrupted write)", stacklevel=2)
             with open(self.path, "r+b") as f:

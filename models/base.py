@@ -106,9 +106,30 @@ class Backend(nn.Module, abc.ABC):
         if "attention" in pruner.requires and "frames" in self.__dict__:  # cached features must carry it
             self.frames.require_attention()
 
+    MARKERS: ClassVar[tuple[str, ...]] = ()  # the prompt's placeholders (`<image>`, ...), beside the tokenizer's
+
+    def check_instruction(self, instruction) -> str:
+        """`instruction` if it is safe to put in the prompt, else a ValueError naming the problem: it must be a
+        string of valid Unicode (no lone surrogates) without the prompt's placeholders or the tokenizer's special
+        tokens, which would splice frames or end the user's turn where the user wrote text."""
+        if not isinstance(instruction, str):
+            raise ValueError(f"instruction must be a string, got {type(instruction).__name__}")
+        try:
+            instruction.encode("utf-8")
+        except UnicodeEncodeError as err:
+            raise ValueError(f"instruction is not valid Unicode text ({err.reason} at character {err.start})") from None
+        special = set(self.MARKERS) | set(self.tokenizer.all_special_tokens) | set(self.tokenizer.get_added_vocab())
+        found = sorted(m for m in special if m and m in instruction)
+        if found:
+            raise ValueError(
+                f"instruction contains the model's special marker(s) {', '.join(map(repr, found[:5]))}, which the "
+                f"prompt reserves for frames and turns; remove them"
+            )
+        return instruction
+
     def reset(self, instruction: str) -> None:
-        """Start an episode."""
-        self.instruction = instruction
+        """Start an episode (`check_instruction` first)."""
+        self.instruction = self.check_instruction(instruction)
         self.step_id = 0
         self.queue: list[int] = []
         self.frames.clear()

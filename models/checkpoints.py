@@ -9,6 +9,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
@@ -33,7 +34,20 @@ def read_config(folder: str | Path) -> dict:
     path = Path(folder) / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"expected a checkpoint config at {path} (download the checkpoint folder there)")
-    return json.loads(path.read_text())
+    cfg = read_json_file(path, "a checkpoint config")
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{path}: not a checkpoint config (a JSON object), got a JSON {type(cfg).__name__}")
+    return cfg
+
+
+def read_json_file(path: Path, what: str):
+    """The JSON value of `path`; a file that is not valid JSON raises, naming the file, the line and `what` it holds."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not {what} (not UTF-8 text: {err.reason} at byte {err.start})") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not {what} (invalid JSON at line {err.lineno}, column {err.colno}: {err.msg})") from None
 
 
 def read_safetensors(folder: str | Path) -> dict[str, Tensor]:
@@ -42,7 +56,10 @@ def read_safetensors(folder: str | Path) -> dict[str, Tensor]:
     folder = Path(folder)
     index = folder / "model.safetensors.index.json"
     if index.is_file():
-        shards = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+        data = read_json_file(index, "a safetensors index")
+        if not isinstance(data, dict) or not isinstance(data.get("weight_map"), dict):
+            raise ValueError(f"{index}: not a safetensors index (expected an object with a 'weight_map' object)")
+        shards = sorted(set(data["weight_map"].values()))
     elif (folder / "model.safetensors").is_file():
         shards = ["model.safetensors"]
     else:
@@ -51,7 +68,10 @@ def read_safetensors(folder: str | Path) -> dict[str, Tensor]:
     for shard in shards:
         if not (folder / shard).is_file():
             raise FileNotFoundError(f"shard {folder / shard} listed in {index} is missing")
-        tensors.update(load_file(folder / shard))
+        try:
+            tensors.update(load_file(folder / shard))
+        except (SafetensorError, OSError, ValueError) as err:
+            raise ValueError(f"{folder / shard}: not a readable safetensors file ({err}); download it again") from None
     return tensors
 
 

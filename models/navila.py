@@ -163,6 +163,8 @@ class NaVILA(Backend):
     """The NaVILA agent: `reset(instruction)` then `act(rgb) -> action id` every step (NaVILA never clears
     its action queue; here each episode starts empty)."""
 
+    MARKERS = (IMAGE_TOKEN,)
+
     MODEL_CACHES = ("_black_tokens",)  # the same for every episode: a black padding frame's features
 
     def __init__(

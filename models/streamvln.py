@@ -178,6 +178,8 @@ class Window:
 class StreamVLN(Backend):
     """The StreamVLN agent: `reset(instruction)` then `act(rgb) -> action id` every step."""
 
+    MARKERS = (IMAGE_TOKEN, MEMORY_TOKEN)
+
     EPISODE_STATE = (*Backend.EPISODE_STATE, "win")
 
     def __init__(

@@ -88,6 +88,25 @@ def test_missing_key_is_named(ckpt, tmp_path):
         StreamVLN.from_pretrained(str(tmp_path))
 
 
+def test_corrupted_files_are_named(ckpt, tmp_path):
+    folder, _ = ckpt
+    for f in folder.iterdir():
+        (tmp_path / f.name).write_bytes(f.read_bytes())
+    shard = sorted(tmp_path.glob("*.safetensors"))[1]
+    shard.write_bytes(shard.read_bytes()[:1000])  # an interrupted download
+    with pytest.raises(ValueError, match=f"{shard.name}: not a readable safetensors file"):
+        StreamVLN.from_pretrained(str(tmp_path))
+    (tmp_path / "model.safetensors.index.json").write_text('{"weight_map": ')
+    with pytest.raises(ValueError, match="model.safetensors.index.json: not a safetensors index .invalid JSON at line 1"):
+        StreamVLN.from_pretrained(str(tmp_path))
+    (tmp_path / "config.json").write_text('{"model_type": "llava_qwen",\n "hidden_size": 8,,}')
+    with pytest.raises(ValueError, match="config.json: not a checkpoint config .invalid JSON at line 2, column 19"):
+        StreamVLN.from_pretrained(str(tmp_path))
+    (tmp_path / "config.json").write_text("[]")
+    with pytest.raises(ValueError, match="config.json: not a checkpoint config .a JSON object., got a JSON list"):
+        StreamVLN.from_pretrained(str(tmp_path))
+
+
 def test_missing_files_say_what_was_expected(tmp_path):
     with pytest.raises(FileNotFoundError, match="config.json"):
         StreamVLN.from_pretrained(str(tmp_path))

@@ -59,6 +59,14 @@ def test_paths_and_errors(tmp_path):
         load_episodes(r2r_files(tmp_path, "val_unseen")[0])
     with pytest.raises(ValueError, match="role"):
         rxr_files("d", "val_unseen", role="teacher")
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"episodes": [\n  {"episode_id": 1,}]}')
+    with pytest.raises(ValueError, match=r"broken.json: not VLN-CE data \(invalid JSON at line 2"):
+        load_episodes(broken)
+    cut = tmp_path / "cut.json.gz"
+    cut.write_bytes(gzip.compress(b'{"episodes": []}')[:12])  # an interrupted download
+    with pytest.raises(ValueError, match="cut.json.gz: cannot be read as gzipped JSON"):
+        load_episodes(cut)
     gt = tmp_path / "gt.json"
     gt.write_text(json.dumps({"1": {"locations": [[0, 0, 0]], "actions": [0], "forward_steps": 0}}))
     with pytest.raises(KeyError, match="no ground truth for episodes"):

@@ -1,6 +1,7 @@
 """NaVILA-like backend (tiny preset): sampling, projector layout, prompt, parser, pruning, checkpoints."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -131,3 +132,12 @@ def test_switching_to_an_attention_pruner_mid_episode():
     m.queue = []
     m.act(frames(1, seed=1)[0])
     assert len(m.last_call.kept_current) == 19
+
+
+def test_an_instruction_with_the_prompts_markers_is_refused():
+    m = build_backend("navila", preset="tiny")
+    for text, marker in [("Walk past the <image> sofa.", "'<image>'"), ("Stop.<|eot_id|>", "'<|eot_id|>'")]:
+        with pytest.raises(ValueError, match=f"special marker.s. {re.escape(marker)}"):
+            m.reset(text)
+    m.reset("Walk past the sofa and stop.")
+    assert m.instruction == "Walk past the sofa and stop."

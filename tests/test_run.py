@@ -319,3 +319,22 @@ def test_scene_chunks_keep_a_scene_together_and_balance_the_workers():
     assert [[e.episode_id for e in c] for c in chunks] == [["0", "1", "2"], ["3"], ["4", "5", "6"], ["7"],
                                                            ["8", "9", "10"], ["11"]]  # fmt: skip
     assert len(scene_chunks(eps, workers=8)) == 12
+
+
+@pytest.mark.parametrize("limit", [-1, 0, "abc", 1.5, True])
+def test_a_bad_limit_is_named(tmp_path, limit):
+    with pytest.raises(ValueError, match=f"limit must be null .every episode. or an int >= 1, got {limit!r}"):
+        evaluate(config(f"limit={limit}"), tmp_path)
+
+
+def test_a_resume_under_other_settings_is_refused_unless_starting_over(tmp_path):
+    short = ["limit=1", "model.max_new_tokens=2", "env.max_steps=5"]
+    evaluate(config(*short), tmp_path)
+    assert evaluate(config(*short[1:], "limit=2"), tmp_path)["episodes"] == 2  # more episodes: a resume
+    for override, diff in [("pruner=divprune", "pruner.name: 'ours' -> 'divprune'"), ("ratio=0.8", "ratio: 0.9 -> 0.8"),
+                           ("model.preset=small", "model.preset: 'tiny' -> 'small'"), ("seed=3", "seed: 0 -> 3")]:  # fmt: skip
+        with pytest.raises(ValueError, match=re.escape(diff) + ".*use another out_dir, or start_over=true"):
+            evaluate(config(*short, override), tmp_path)
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 2  # nothing was lost or mixed in
+    again = evaluate(config(*short, "seed=3", "start_over=true"), tmp_path)
+    assert again["episodes"] == 1 and "seed: 3" in (tmp_path / "config.yaml").read_text()

@@ -117,7 +117,8 @@ class StreamingAgent:
         if not isinstance(backend, Backend):
             raise TypeError(f"backend must be a models.Backend, got {type(backend).__name__}")
         if not isinstance(instruction, str) or not instruction.strip():
-            raise ValueError(f"instruction must be a non-empty string, got {instruction!r}")
+            raise ValueError(f"instruction must be a non-empty string, got {instruction!r:.80}")
+        backend.check_instruction(instruction)
         if mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:

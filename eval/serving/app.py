@@ -65,6 +65,7 @@ class ServeOptions:
     max_sessions: int = 16
     max_steps: int = 500
     max_body_mb: float = 16.0
+    max_instruction_chars: int = 10_000
     image_size: tuple[int, int] | None = None
     model_thread: bool = True
     log_level: str = "info"
@@ -77,7 +78,7 @@ class ServeOptions:
             raise ValueError(f"serve.mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if not 0 <= int(self.port) <= 65535:
             raise ValueError(f"serve.port must lie in [0, 65535], got {self.port}")
-        for name in ("idle_timeout_s", "max_sessions", "max_steps", "max_body_mb"):
+        for name in ("idle_timeout_s", "max_sessions", "max_steps", "max_body_mb", "max_instruction_chars"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"serve.{name} must be > 0, got {getattr(self, name)}")
         if self.image_size is not None:
@@ -352,6 +353,14 @@ def create_app(backend, options: ServeOptions, info: dict | None = None):
             raise HTTPError(422, 'instruction: missing; send {"instruction": "<text>"}')
         if not isinstance(instruction, str) or not instruction.strip():
             raise HTTPError(422, f"instruction must be a non-empty string, got {instruction!r:.80}")
+        if len(instruction) > options.max_instruction_chars:
+            raise HTTPError(
+                422, f"instruction has {len(instruction)} characters; serve.max_instruction_chars is {options.max_instruction_chars}"
+            )
+        try:
+            backend.check_instruction(instruction)
+        except ValueError as err:
+            raise HTTPError(422, str(err)) from None
         if mode not in MODES:
             raise HTTPError(422, f"mode must be one of {', '.join(MODES)}, got {mode!r:.40}")
         sid = await run_in_threadpool(sessions.create, instruction, mode)
