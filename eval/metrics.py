@@ -98,28 +98,44 @@ def _numeric_keys(record: dict) -> list[str]:
     return [k for k, v in record.items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
 
 
+def _finite(records: list[dict], key: str) -> np.ndarray:
+    values = np.array([r[key] for r in records], dtype=np.float64)
+    return values[np.isfinite(values)]
+
+
 def standard_errors(records: Iterable[dict]) -> dict:
-    """Standard error of each `aggregate` mean: sample standard deviation (ddof 1) / sqrt(n), in the
-    mean's units (rates x100); empty for fewer than 2 episodes."""
+    """Standard error of each `aggregate` mean over its finite values: sample standard deviation (ddof 1) /
+    sqrt(n), in the mean's units (rates x100); empty for fewer than 2 episodes, NaN for a metric with fewer than
+    2 finite values."""
     records = list(records)
     if len(records) < 2:
         return {}
-    keys = _numeric_keys(records[0])
     out = {}
-    for k in keys:
-        se = float(np.std([r[k] for r in records], ddof=1) / np.sqrt(len(records)))
+    for k in _numeric_keys(records[0]):
+        values = _finite(records, k)
+        se = float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
         out[k] = 100.0 * se if k in RATE_KEYS else se
     return out
 
 
 def aggregate(records: Iterable[dict]) -> dict:
-    """Plain means over episodes of every numeric metric; rates (`RATE_KEYS`) reported x100."""
+    """Means over episodes of every numeric metric, rates (`RATE_KEYS`) reported x100. A non-finite value (a
+    goal the start cannot reach: infinite geodesic distance, so SPL and NE are NaN / inf) is left out of its
+    metric's mean, as NaVILA's evaluation aggregates (VLN-CE's plain mean would be NaN); `non_finite` counts,
+    per metric, the episodes left out, and `unreachable_goals` the episodes with an infinite start distance."""
     records = list(records)
     if not records:
         return {"episodes": 0}
-    keys = _numeric_keys(records[0])
-    out = {"episodes": len(records)}
-    for k in keys:
-        mean = float(np.mean([r[k] for r in records]))
+    out: dict = {"episodes": len(records)}
+    dropped = {}
+    for k in _numeric_keys(records[0]):
+        values = _finite(records, k)
+        mean = float(np.mean(values)) if len(values) else float("nan")
         out[k] = 100.0 * mean if k in RATE_KEYS else mean
+        if len(values) < len(records):
+            dropped[k] = len(records) - len(values)
+    if dropped:
+        out["non_finite"] = dropped
+    if "start_goal_distance" in out:
+        out["unreachable_goals"] = sum(not np.isfinite(r["start_goal_distance"]) for r in records)
     return out

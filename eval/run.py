@@ -11,6 +11,7 @@ the other jobs go on.
 
 from __future__ import annotations
 
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -33,11 +34,14 @@ def main(cfg: DictConfig) -> None:
         print(f"{out}: SR {summary.get('success', 0):.1f} SPL {summary.get('spl', 0):.1f}")
         if rank_and_world()[0] == 0:
             print("\n".join(comparison(cfg, summary, out)))
-    except Exception:
+    except Exception as err:
         (out / "failed.txt").write_text(traceback.format_exc())
-        if HydraConfig.get().mode.name != "MULTIRUN":
+        if HydraConfig.get().mode.name == "MULTIRUN":
+            print(f"{out}: failed, see {out / 'failed.txt'}", file=sys.stderr)
+        elif os.environ.get("HYDRA_FULL_ERROR") == "1":
             raise
-        print(f"{out}: failed, see {out / 'failed.txt'}", file=sys.stderr)
+        else:  # one line; the trace is in failed.txt
+            sys.exit(f"error: {type(err).__name__}: {err}  (traceback: {out / 'failed.txt'}; HYDRA_FULL_ERROR=1 prints it)")
 
 
 if __name__ == "__main__":

@@ -60,6 +60,9 @@ def read_safetensors(folder: str | Path) -> dict[str, Tensor]:
         if not isinstance(data, dict) or not isinstance(data.get("weight_map"), dict):
             raise ValueError(f"{index}: not a safetensors index (expected an object with a 'weight_map' object)")
         shards = sorted(set(data["weight_map"].values()))
+        outside = [s for s in shards if not isinstance(s, str) or Path(s).name != s]
+        if outside:
+            raise ValueError(f"{index}: shard names must be file names inside the checkpoint folder, got {outside[0]!r}")
     elif (folder / "model.safetensors").is_file():
         shards = ["model.safetensors"]
     else:

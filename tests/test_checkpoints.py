@@ -96,6 +96,11 @@ def test_corrupted_files_are_named(ckpt, tmp_path):
     shard.write_bytes(shard.read_bytes()[:1000])  # an interrupted download
     with pytest.raises(ValueError, match=f"{shard.name}: not a readable safetensors file"):
         StreamVLN.from_pretrained(str(tmp_path))
+    index = json.loads((tmp_path / "model.safetensors.index.json").read_text())
+    index["weight_map"]["lm_head.weight"] = "../elsewhere.safetensors"
+    (tmp_path / "model.safetensors.index.json").write_text(json.dumps(index))
+    with pytest.raises(ValueError, match="shard names must be file names inside the checkpoint folder, got '../elsewhere"):
+        StreamVLN.from_pretrained(str(tmp_path))
     (tmp_path / "model.safetensors.index.json").write_text('{"weight_map": ')
     with pytest.raises(ValueError, match="model.safetensors.index.json: not a safetensors index .invalid JSON at line 1"):
         StreamVLN.from_pretrained(str(tmp_path))

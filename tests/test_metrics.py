@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from eval.metrics import aggregate, dtw_distance, episode_metrics
+from eval.metrics import aggregate, dtw_distance, episode_metrics, standard_errors
 
 
 def brute_dtw(q, r):
@@ -67,6 +67,19 @@ def test_aggregate_and_errors():
         episode_metrics(np.zeros((0, 2)), np.zeros((2, 2)), np.zeros(2), True)
     with pytest.raises(ValueError, match="dtw"):
         episode_metrics(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros(2), True, dtw="fast")
+
+
+def test_an_unreachable_goal_is_counted_and_left_out_of_the_means():
+    pos = np.array([[0.0, 0.0], [1.0, 0.0]])
+    far = episode_metrics(pos, pos, np.array([3.0, 0]), True, distance_to_goal=lambda p: float("inf"))
+    assert np.isnan(far["spl"]) and far["navigation_error"] == float("inf")
+    near = [{"success": 1.0, "spl": s, "navigation_error": 1.0, "start_goal_distance": 2.0} for s in (0.5, 1.0)]
+    agg = aggregate([*near, {k: far[k] for k in near[0]}])
+    assert (agg["episodes"], agg["spl"], agg["navigation_error"]) == (3, 75.0, 1.0)  # over the 2 reachable ones
+    assert agg["success"] == pytest.approx(200 / 3)  # finite everywhere: every episode counts
+    assert agg["non_finite"] == {"spl": 1, "navigation_error": 1, "start_goal_distance": 1}
+    assert agg["unreachable_goals"] == 1
+    assert standard_errors([*near, {k: far[k] for k in near[0]}])["spl"] == pytest.approx(25.0)  # std 0.354 of 0.5, 1.0 over sqrt(2)
 
 
 def test_fastdtw_is_exact_on_short_paths_and_an_upper_bound_on_long_ones():

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from eval.datasets import load_dataset
@@ -338,3 +339,19 @@ def test_a_resume_under_other_settings_is_refused_unless_starting_over(tmp_path)
     assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 2  # nothing was lost or mixed in
     again = evaluate(config(*short, "seed=3", "start_over=true"), tmp_path)
     assert again["episodes"] == 1 and "seed: 3" in (tmp_path / "config.yaml").read_text()
+
+
+@pytest.mark.slow
+def test_a_bad_single_run_prints_one_error_line(tmp_path):
+    cmd = [sys.executable, str(ROOT / "eval" / "run.py"), "ratio=1.5", "logger=none", f"out_dir={tmp_path}"]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    lines = [x for x in res.stderr.splitlines() if x.strip()]
+    assert res.returncode == 1 and lines[-1].startswith("error: ValueError: ratio must be in [0, 1), got 1.5")
+    assert not any("Traceback" in x for x in lines)
+    assert "Traceback" in (tmp_path / "ours_r1.5" / "failed.txt").read_text()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks a machine without CUDA")
+def test_cuda_on_a_cpu_only_machine_says_so(tmp_path):
+    with pytest.raises(ValueError, match="model.device=cuda, but torch .* sees no CUDA device; use model.device=cpu"):
+        evaluate(config("model.device=cuda"), tmp_path)
