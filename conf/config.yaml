@@ -20,11 +20,14 @@ eval:
   workers: auto   # episodes in parallel processes: auto = one per core on a CPU (as many as memory holds), 1 on a GPU
   threads: auto   # torch (and CPU renderer) threads per process: auto = the cores left to each; workers x threads <= cores
 
+run_group: ${run_group:${dataset.name},${oc.select:dataset.split,null},${env.name},${model.name},${oc.select:model.checkpoint,null},${oc.select:model.preset,null}}
+run_name: ${run_name:${pruner.name},${ratio},${keep}}
+
 hydra:
   run:
-    dir: ${out_dir}/${pruner.name}_r${ratio}
+    dir: ${out_dir}/${run_group}/${run_name}  # e.g. outputs/miniworld_goal-val_unseen-miniworld/streamvln-streamvln_zoo_miniworld/ours_r0.9
   sweep:
     dir: ${out_dir}/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${pruner.name}_r${ratio}
+    subdir: ${run_group}/${run_name}
   job:
     chdir: false

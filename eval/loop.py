@@ -1,7 +1,7 @@
 """The experiment loop: `evaluate(cfg, out)` runs (or resumes) one evaluation; `eval/run.py` is its Hydra
 entry point.
 
-Each run folder (`${pruner.name}_r${ratio}`) holds the resolved `config.yaml`, `episodes.jsonl`
+Each run folder (`${out_dir}/${run_group}/${run_name}`, `eval.paths`) holds the resolved `config.yaml`, `episodes.jsonl`
 (one record per finished episode, durable, in dataset order) and `summary.json`. Rerunning a folder resumes
 it. On a CPU, `eval.workers` spawned processes run the episodes, scene by scene, each appending to its own
 shard that the run merges at the end (or, after an interruption, when it resumes). A job

@@ -32,8 +32,9 @@ def main(cfg: DictConfig) -> None:
     try:
         summary = evaluate(cfg, out)
         print(f"{out}: SR {summary.get('success', 0):.1f} SPL {summary.get('spl', 0):.1f}")
-        if rank_and_world()[0] == 0:
-            print("\n".join(comparison(cfg, summary, out)))
+        lines = comparison(cfg, summary, out) if rank_and_world()[0] == 0 else []
+        if lines:
+            print("\n".join(lines))
     except Exception as err:
         (out / "failed.txt").write_text(traceback.format_exc())
         if HydraConfig.get().mode.name == "MULTIRUN":

@@ -48,7 +48,7 @@ def run_job(tree: Path, overrides: list[str], out: Path, busy: bool) -> dict:
     wall = time.perf_counter() - start
     if res.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed in {tree}:\n{res.stderr[-3000:]}")
-    folder = out / "ours_r0.9"
+    (folder,) = {p.parent for p in out.rglob("summary.json")}  # the run folder, however the tree names it
     records, _ = read_jsonl(folder / "episodes.jsonl")
     summary = json.loads((folder / "summary.json").read_text())
     return {

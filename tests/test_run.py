@@ -110,6 +110,7 @@ def test_sweep_isolates_a_failing_job(tmp_path):
     ]
     subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=tmp_path, timeout=600)
     (sweep,) = (tmp_path / "multirun").iterdir()
+    sweep = sweep / "miniworld_goal-val_unseen-miniworld" / "streamvln-streamvln_zoo_miniworld"
     assert json.loads((sweep / "ours_r0.9" / "summary.json").read_text())["episodes"] == 1
     assert json.loads((sweep / "none_r0.9" / "summary.json").read_text())["episodes"] == 1
     assert "ratio must be in [0, 1)" in (sweep / "ours_r1.0" / "failed.txt").read_text()
@@ -194,7 +195,7 @@ def test_torchrun_shards_episodes_and_rank0_merges(tmp_path):
     ]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
-    (folder,) = (tmp_path / "multi").iterdir()
+    folder = tmp_path / "multi" / "r2r_sample-kinematic" / "streamvln-preset-tiny" / "ours_r0.9"
     merged = [json.loads(x) for x in (folder / "episodes.jsonl").read_text().splitlines()]
     alone = [json.loads(x) for x in (tmp_path / "single" / "episodes.jsonl").read_text().splitlines()]
     assert not list(folder.glob("episodes.rank*.jsonl"))
@@ -272,7 +273,7 @@ def test_a_killed_parallel_run_resumes_to_the_sequential_records(tmp_path):
     cmd = [sys.executable, str(ROOT / "eval" / "run.py"), "env=kinematic", "dataset=r2r_sample", "logger=none"]
     cmd += ["model.checkpoint=null", *settings, "eval.workers=2", f"out_dir={tmp_path / 'two'}"]
     run = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    folder, deadline = tmp_path / "two" / "ours_r0.9", time.time() + 300
+    folder, deadline = tmp_path / "two" / "r2r_sample-kinematic" / "streamvln-preset-tiny" / "ours_r0.9", time.time() + 300
     while time.time() < deadline and not any(p.read_text().strip() for p in folder.glob("episodes.*.jsonl")):
         time.sleep(0.2)
     run.send_signal(signal.SIGTERM)
@@ -355,3 +356,24 @@ def test_a_bad_single_run_prints_one_error_line(tmp_path):
 def test_cuda_on_a_cpu_only_machine_says_so(tmp_path):
     with pytest.raises(ValueError, match="model.device=cuda, but torch .* sees no CUDA device; use model.device=cpu"):
         evaluate(config("model.device=cuda"), tmp_path)
+
+
+def test_run_folders_are_named_by_everything_that_changes_results():
+    import eval.paths  # noqa: F401  (registers the resolvers, as eval/run.py does)
+
+    def folder(*overrides):
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            cfg = compose(config_name="config", overrides=list(overrides))
+        return f"{cfg.run_group}/{cfg.run_name}"
+
+    readme = [  # the README's commands, one after another: never one folder
+        folder("pruner=ours", "ratio=0.9"),
+        folder("env=habitat", "dataset=r2r", "model.checkpoint=/ckpt/StreamVLN_Video_qwen_1.5_r2r_rxr_envdrop_scalevln", "pruner=ours", "ratio=0.9"),
+        folder("model=navila", "env=habitat", "dataset=rxr", "model.checkpoint=/ckpt/navila-llama3-8b-8f", "pruner=ours", "ratio=0.9"),
+        folder("model=navila", "env=habitat", "dataset=r2r", "model.checkpoint=/ckpt/navila-llama3-8b-8f", "pruner=ours", "ratio=0.9"),
+    ]
+    assert readme[0] == "miniworld_goal-val_unseen-miniworld/streamvln-streamvln_zoo_miniworld/ours_r0.9"
+    assert readme[2] == "rxr-val_unseen-habitat/navila-navila-llama3-8b-8f/ours_r0.9"
+    assert len(set(readme)) == 4
+    assert folder("keep=72").endswith("/ours_k72") and folder("model.checkpoint=null").split("/")[1] == "streamvln-preset-tiny"
+    assert folder("dataset.split=val_seen") != readme[0] and folder("pruner=divprune").endswith("/divprune_r0.9")

@@ -1,7 +1,7 @@
 """Build the paper's Table I from evaluation run folders.
 
     python tools/collect.py outputs/multirun/2025-01-01_12-00-00 [--out DIR]
-    python tools/collect.py outputs/ours_r0.9 outputs/none_r0.9 --out results/
+    python tools/collect.py outputs/miniworld_goal-val_unseen-miniworld --out results/   # every run below it
 
 The library behind it (what it computes, reads and writes): `eval.analysis.tables`.
 """

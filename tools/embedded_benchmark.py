@@ -60,7 +60,7 @@ def evaluations(args) -> list[tuple[str, list[str]]]:
     runs = [("none_r0", [*base, "pruner=none", "ratio=0"])]
     for pruner in args.pruners:
         runs += [(f"{pruner}_r{r}", [*base, f"pruner={pruner}", f"ratio={r}"]) for r in args.ratios]
-    return runs
+    return [(name, [*cmd, f"hydra.run.dir={args.runs}/{name}"]) for name, cmd in runs]  # one experiment: flat
 
 
 def summaries(args) -> list[tuple[str, list[str]]]:
