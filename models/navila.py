@@ -210,11 +210,12 @@ class NaVILA(Backend):
         cls,
         path: str,
         pruner: Pruner | None = None,
-        dtype: str | torch.dtype = "bfloat16",
+        dtype: str | torch.dtype = "float16",
         device: str = "cpu",
         **kwargs,
     ) -> "NaVILA":
-        """Load a released NaVILA folder: `config.json` (`model_type: llava_llama`) with `llm/`
+        """Load a released NaVILA folder (in float16 unless `dtype` says otherwise: the authors' loader,
+        `llava/model/builder.py`): `config.json` (`model_type: llava_llama`) with `llm/`
         (Llama weights and tokenizer), `vision_tower/` (SigLIP) and `mm_projector/`
         (`layers.1/2/4.*`) subfolders, without hub access."""
         from transformers import AutoTokenizer

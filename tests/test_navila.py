@@ -115,6 +115,7 @@ def test_checkpoint_round_trip(tmp_path):
     loaded = NaVILA.from_pretrained(str(tmp_path), dtype="float32", max_new_tokens=3)
     model.max_new_tokens = 3
     assert run(model, 4) == run(loaded, 4) and torch.equal(model.last_logits, loaded.last_logits)
+    assert NaVILA.from_pretrained(str(tmp_path)).llm.dtype == torch.float16  # the authors' loader's dtype
 
 
 def test_checkpoint_missing_subfolder(tmp_path):

@@ -38,7 +38,9 @@ def test_every_experiment_composes(experiment):
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose(primary, overrides=[f"+experiment={experiment}"])
     OmegaConf.to_container(cfg, resolve=True)  # every interpolation resolves
-    if primary == "config":
+    if experiment.startswith("navila_"):  # a released checkpoint on a GPU, on the real data
+        assert (cfg.model.name, cfg.env.name, cfg.model.device) == ("navila", "habitat", "cuda")
+    elif primary == "config":
         assert cfg.model.checkpoint == "zoo/streamvln_zoo_miniworld" and cfg.dataset.name == "miniworld_goal"
     else:
         assert (cfg.device, cfg.workers) == ("cuda", "auto")

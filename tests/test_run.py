@@ -377,3 +377,13 @@ def test_run_folders_are_named_by_everything_that_changes_results():
     assert len(set(readme)) == 4
     assert folder("keep=72").endswith("/ours_k72") and folder("model.checkpoint=null").split("/")[1] == "streamvln-preset-tiny"
     assert folder("dataset.split=val_seen") != readme[0] and folder("pruner=divprune").endswith("/divprune_r0.9")
+
+
+def test_the_navila_recipes_are_the_authors_protocol():
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        rxr = compose(config_name="config", overrides=["+experiment=navila_rxr"])
+        r2r = compose(config_name="config", overrides=["+experiment=navila_r2r"])
+        vlnce = compose(config_name="config", overrides=["dataset=rxr"])
+    assert (rxr.model.name, rxr.model.dtype, rxr.env.name, list(rxr.dataset.languages)) == ("navila", "float16", "habitat", ["en-US"])
+    assert (r2r.dataset.name, r2r.model.dtype) == ("r2r", "float16")
+    assert list(vlnce.dataset.languages) == ["en-US", "en-IN"]  # VLN-CE's English set where VLN-CE is the reference
