@@ -105,6 +105,7 @@ def run_episode(agent, env, episode: Episode) -> dict:
         "latency_ms": latency,
         "kept_current_tokens": kept,
         "kept_history_tokens": kept_history,
+        "fallbacks": agent.end_episode(),
     }
 
 

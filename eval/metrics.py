@@ -122,7 +122,9 @@ def aggregate(records: Iterable[dict]) -> dict:
     """Means over episodes of every numeric metric, rates (`RATE_KEYS`) reported x100. A non-finite value (a
     goal the start cannot reach: infinite geodesic distance, so SPL and NE are NaN / inf) is left out of its
     metric's mean, as NaVILA's evaluation aggregates (VLN-CE's plain mean would be NaN); `non_finite` counts,
-    per metric, the episodes left out, and `unreachable_goals` the episodes with an infinite start distance."""
+    per metric, the episodes left out, and `unreachable_goals` the episodes with an infinite start distance.
+    Records with `fallbacks` (a backend's departures from the authors' protocol) add their totals and
+    `episodes_with_fallbacks`."""
     records = list(records)
     if not records:
         return {"episodes": 0}
@@ -138,4 +140,11 @@ def aggregate(records: Iterable[dict]) -> dict:
         out["non_finite"] = dropped
     if "start_goal_distance" in out:
         out["unreachable_goals"] = sum(not np.isfinite(r["start_goal_distance"]) for r in records)
+    if any("fallbacks" in r for r in records):  # steps where the run left the authors' protocol (`Backend.fallback`)
+        totals: dict[str, int] = {}
+        for r in records:
+            for name, n in (r.get("fallbacks") or {}).items():
+                totals[name] = totals.get(name, 0) + int(n)
+        out["fallbacks"] = totals
+        out["episodes_with_fallbacks"] = sum(bool(r.get("fallbacks")) for r in records)
     return out

@@ -130,6 +130,7 @@ class Backend(nn.Module, abc.ABC):
     def reset(self, instruction: str) -> None:
         """Start an episode (`check_instruction` first)."""
         self.instruction = self.check_instruction(instruction)
+        self.fallbacks: dict[str, int] = {}  # this episode's departures from the authors' protocol (`fallback`)
         self.step_id = 0
         self.queue: list[int] = []
         self.frames.clear()
@@ -146,6 +147,20 @@ class Backend(nn.Module, abc.ABC):
             self.last_call = dataclasses.replace(self.last_call, ms=(time.perf_counter() - start) * 1e3)
         self.step_id += 1
         return self.queue.pop(0)
+
+    def fallback(self, name: str) -> None:
+        """Count one step where the authors' code would have crashed or leaked state and this backend went on
+        (`name`, e.g. `unparsed_answer`); an episode's counts go into its record and the run's summary."""
+        self.fallbacks[name] = self.fallbacks.get(name, 0) + 1
+
+    def end_episode(self) -> dict[str, int]:
+        """The episode is over: its fallback counts (an action queue left over counts as `queue_dropped` where
+        `QUEUE_LEAKS`: the authors' loop would have executed it in the next episode)."""
+        if self.QUEUE_LEAKS and self.queue:
+            self.fallback("queue_dropped")
+        return dict(self.fallbacks)
+
+    QUEUE_LEAKS: ClassVar[bool] = False
 
     @abc.abstractmethod
     def call(self) -> list[int]:

@@ -164,6 +164,7 @@ class NaVILA(Backend):
     its action queue; here each episode starts empty)."""
 
     MARKERS = (IMAGE_TOKEN,)
+    QUEUE_LEAKS = True  # NaVILA's loop keeps an unfinished action queue into the next episode
 
     MODEL_CACHES = ("_black_tokens",)  # the same for every episode: a black padding frame's features
 
@@ -385,6 +386,8 @@ class NaVILA(Backend):
             logits = self.runner.forward(self.llm.get_input_embeddings()(token).unsqueeze(0), cache, pruner)
         text = self.tokenizer.decode(out, skip_special_tokens=True).strip()
         self.last_call = CallRecord(self.step_id, slots[:-1], embeds.shape[1], text, **info)
+        if not any(pattern.search(text) for _, pattern in _PATTERNS):
+            self.fallback("unparsed_answer")  # upstream's parser fails on it; here: STOP
         return parse_navila(text)
 
     def _black(self, n: int) -> tuple[Tensor, Tensor | None]:

@@ -472,6 +472,8 @@ class StreamVLN(Backend):
         current = len(self.frames) - 1
         first = self.win.cache is None and not self.win.embeds
         history = history_indices(current, self.num_history) if first else []
+        if first and current % self.window_size:
+            self.fallback("window_start_off_grid")  # upstream's memory is empty here (#80); history from this step
         image, memory, info = self.visual_tokens(current, history)
         kept = self.kept_layout(info, history)
         new, visual, offsets = self.embed_prompt(self.prompt_text(first, bool(history)), image, memory, kept)

@@ -106,3 +106,32 @@ def test_never_moves_stops_at_exactly_the_radius_and_backtracks():
     assert back["oracle_success"] == 1.0 and back["success"] == 0.0 and back["path_length"] == pytest.approx(8.0)
     ok = episode_metrics(np.array([[0.0, 0], [4, 0], [1, 0], [4, 0]]), ref, goal, True)  # backtracks, succeeds
     assert ok["success"] == 1.0 and ok["spl"] == pytest.approx(5.0 / 10.0)
+
+
+def test_fastdtw_gives_the_exact_ndtw_on_long_rxr_style_paths():
+    pytest.importorskip("fastdtw")
+    from eval.envs.miniworld import load_miniworld
+
+    rng, gaps = np.random.default_rng(0), []
+    for e in load_miniworld("val_unseen", 6, "rxr"):
+        ref = np.asarray(e.dense_reference, dtype=float)  # 46-73 points
+        s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(ref, axis=0), axis=1))])
+        t = np.arange(0, s[-1], 0.25)
+        walk = np.stack([np.interp(t, s, ref[:, i]) for i in range(3)], 1)  # the reference at 0.25 m steps
+        sway = walk + np.outer(np.sin(t), [1.0, 0, 0])
+        stall = np.repeat(walk, rng.integers(1, 5, len(walk)), axis=0)  # turns in place repeat positions
+        wander = np.cumsum(rng.normal(0, 0.25, (60, 3)) * [1, 0, 1], 0)
+        detour = np.concatenate([walk[: len(walk) // 2], walk[len(walk) // 2] + wander])
+        for q in (sway, stall, detour):
+            exact, fast = (episode_metrics(q, ref, e.goal, True, dtw=d) for d in ("exact", "fastdtw"))
+            assert fast["dtw"] >= exact["dtw"] - 1e-9  # fastdtw searches a subset of the warping paths
+            gaps.append(exact["ndtw"] - fast["ndtw"])
+    assert 0 <= min(gaps) and max(gaps) < 1e-4  # within 0.01 nDTW points (2.7e-5 here); fastdtw is never above
+
+
+def test_fallbacks_of_the_episodes_are_summed():
+    recs = [{"success": 1.0, "fallbacks": {}}, {"success": 0.0, "fallbacks": {"unparsed_answer": 2, "queue_dropped": 1}},
+            {"success": 0.0, "fallbacks": {"unparsed_answer": 1}}]  # fmt: skip
+    agg = aggregate(recs)
+    assert agg["fallbacks"] == {"unparsed_answer": 3, "queue_dropped": 1} and agg["episodes_with_fallbacks"] == 2
+    assert "fallbacks" not in aggregate([{"success": 1.0}])

@@ -142,3 +142,17 @@ def test_an_instruction_with_the_prompts_markers_is_refused():
             m.reset(text)
     m.reset("Walk past the sofa and stop.")
     assert m.instruction == "Walk past the sofa and stop."
+
+
+def test_unparsed_answers_and_a_dropped_action_queue_are_counted():
+    m = build_backend("navila", seed=1, max_new_tokens=3)
+    m.reset("Walk past the sofa and stop.")
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        m.act(rng.integers(0, 256, (32, 32, 3), dtype=np.uint8))
+    calls = m.fallbacks.get("unparsed_answer", 0)
+    assert calls >= 1  # the random model's answers match no NaVILA pattern: STOP, where upstream's parser fails
+    m.queue = [1, 1]  # an episode ends (step limit) with actions left: NaVILA's loop would run them next episode
+    assert m.end_episode() == {"unparsed_answer": calls, "queue_dropped": 1}
+    m.reset("Walk past the sofa and stop.")
+    assert m.end_episode() == {}

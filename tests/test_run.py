@@ -349,7 +349,8 @@ def test_a_bad_single_run_prints_one_error_line(tmp_path):
     lines = [x for x in res.stderr.splitlines() if x.strip()]
     assert res.returncode == 1 and lines[-1].startswith("error: ValueError: ratio must be in [0, 1), got 1.5")
     assert not any("Traceback" in x for x in lines)
-    assert "Traceback" in (tmp_path / "ours_r1.5" / "failed.txt").read_text()
+    (failed,) = tmp_path.rglob("ours_r1.5/failed.txt")
+    assert "Traceback" in failed.read_text()
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks a machine without CUDA")

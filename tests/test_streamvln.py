@@ -344,3 +344,18 @@ def test_a_preset_takes_its_input_size_from_vision():
     for bad in (13, 0, "168"):
         with pytest.raises(ValueError, match=f"image_size must be an int >= the patch size 14, got {bad!r}"):
             StreamVLN.from_preset("zoo_miniworld", vision={"image_size": bad})
+
+
+def test_a_window_opened_off_its_grid_is_counted_as_a_fallback():
+    def chunked(m, n):  # every call plans n actions
+        call = m.call
+        m.call = lambda: (call() + [1] * n)[:n]
+        return m
+
+    m = chunked(tiny(seed=4), 3)  # calls at 0, 3, 6, then 9: the window of step 8 opens at 9
+    run(m, 24)
+    firsts = [c for c in range(0, 24, 3) if c // 8 != (c - 3) // 8 or c == 0]  # a call's step in a new window
+    assert m.end_episode() == {"window_start_off_grid": sum(c % 8 != 0 for c in firsts)} != {}
+    aligned = chunked(tiny(seed=4), 4)
+    run(aligned, 24)
+    assert aligned.end_episode() == {}
