@@ -81,6 +81,9 @@ class Scripted:
     def act(self, obs):
         return self.queue.pop(0) if self.queue else 0
 
+    def end_episode(self):
+        return {}
+
 
 @pytest.mark.slow
 def test_replayed_and_recorded_final_positions_give_the_same_outcomes(tmp_path, capsys):

@@ -169,6 +169,9 @@ def test_geodesic_distance_is_used_where_the_env_has_one():
         def reset(self, instruction):
             pass
 
+        def end_episode(self):
+            return {}
+
     ep = load_dataset(config().dataset)[0]
     rec = run_episode(Agent(), Env(), ep)
     assert rec["navigation_error"] == 10.0 and rec["start_goal_distance"] == 10.0 and rec["success"] == 0.0
