@@ -1,4 +1,5 @@
-"""NaVILA-like agent on transformers: SigLIP (`hidden_states[-2]`), the `mlp_downsample` projector
+"""NaVILA-like agent on transformers: SigLIP (`hidden_states[-2]`, or the checkpoint's `mm_vision_select_layer`
+-1; `vision_select`), the `mlp_downsample` projector
 (196 tokens per frame), a Llama LLM, 8 frames per call and NaVILA's prompt and action parser.
 
 Faithful to AnjieCheng/NaVILA (`navila_trainer.py`, `base_projector.py`):
@@ -117,6 +118,31 @@ def parse_navila(text: str) -> list[int]:
     return [action] * max(1, amount // unit)
 
 
+SELECT_LAYERS = (-2, -1)  # `mm_vision_select_layer`s the tower runs: hidden_states[-2] (NaVILA's) or the last
+
+
+def vision_select(cfg: dict, source: str) -> int:
+    """`mm_vision_select_layer` of a NaVILA config, after checking the fields upstream's vision encoder reads:
+    `mm_vision_select_feature` must be `cls_patch` (every token; SigLIP has no class token, and `patch` would
+    drop patch 0 of the grid the `mlp_downsample` projector folds 2 x 2) and `mm_use_im_patch_token` false (no
+    `<im_patch>` token, no resized embeddings). Missing fields and other values raise, naming the field."""
+    for name in ("mm_vision_select_layer", "mm_vision_select_feature", "mm_use_im_patch_token"):
+        if name not in cfg:
+            raise KeyError(f"{source}: {name} is missing (NaVILA's releases set it; its vision encoder reads it)")
+    if cfg["mm_vision_select_layer"] not in SELECT_LAYERS:
+        raise ValueError(
+            f"{source}: mm_vision_select_layer must be one of {SELECT_LAYERS}, got {cfg['mm_vision_select_layer']!r}"
+        )
+    if cfg["mm_vision_select_feature"] != "cls_patch":
+        raise ValueError(
+            f"{source}: mm_vision_select_feature must be 'cls_patch' (every SigLIP token), got "
+            f"{cfg['mm_vision_select_feature']!r}: 'patch' drops token 0, which the 2 x 2 mlp_downsample grid needs"
+        )
+    if cfg["mm_use_im_patch_token"] not in (False, None):
+        raise ValueError(f"{source}: mm_use_im_patch_token must be false (no <im_patch> token here), got {cfg['mm_use_im_patch_token']!r}")
+    return int(cfg["mm_vision_select_layer"])
+
+
 def sample_frames(num_past: int, num_frames: int = 8) -> list[int | None]:
     """Frame indices of one call given `num_past` past frames (the current one is `num_past`):
     front-padded with black frames (None) to `num_frames`, 7 history frames at
@@ -176,9 +202,13 @@ class NaVILA(Backend):
         pruner: Pruner | None = None,
         num_frames: int = 8,
         max_new_tokens: int = 32,
+        vision_select_layer: int = -2,
     ):
         super().__init__()
-        self.vision = SiglipTower(vision_config, skip_last=True)
+        if vision_select_layer not in SELECT_LAYERS:
+            raise ValueError(f"vision_select_layer must be one of {SELECT_LAYERS}, got {vision_select_layer!r}")
+        self.vision_select_layer = vision_select_layer
+        self.vision = SiglipTower(vision_config, skip_last=vision_select_layer == -2)
         self.mm_projector = DownsampleProjector(vision_config.hidden_size, llm_config.hidden_size)
         self.llm = LlamaForCausalLM(llm_config)
         self.runner = LayerwiseLM(self.llm)
@@ -252,6 +282,7 @@ class NaVILA(Backend):
         except (OSError, ValueError) as err:
             raise FileNotFoundError(f"no tokenizer in {path}/llm (NaVILA keeps it next to the LLM weights)") from err
         kwargs.setdefault("num_frames", cfg.get("num_video_frames", 8))
+        kwargs.setdefault("vision_select_layer", vision_select(cfg, f"{path}/config.json"))
         with torch.device("meta"):
             model = cls(vision, llm, tokenizer, pruner=pruner, **kwargs)
         dt = dtype_of(dtype)
@@ -298,7 +329,7 @@ class NaVILA(Backend):
             "mm_hidden_size": self.vision.config.hidden_size,
             "image_aspect_ratio": "resize",
             "num_video_frames": self.num_frames,
-            "mm_vision_select_layer": -2,
+            "mm_vision_select_layer": self.vision_select_layer,
             "mm_vision_select_feature": "cls_patch",
             "mm_use_im_start_end": False,
             "mm_use_im_patch_token": False,

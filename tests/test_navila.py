@@ -156,3 +156,26 @@ def test_unparsed_answers_and_a_dropped_action_queue_are_counted():
     assert m.end_episode() == {"unparsed_answer": calls, "queue_dropped": 1}
     m.reset("Walk past the sofa and stop.")
     assert m.end_episode() == {}
+
+
+def test_the_vision_fields_upstream_reads_are_read_or_refused(tmp_path):
+    write_navila(tmp_path, seed=3)
+    path = tmp_path / "config.json"
+    cfg = json.loads(path.read_text())
+    assert NaVILA.from_pretrained(str(tmp_path), dtype="float32").vision.skip_last  # -2: hidden_states[-2]
+    path.write_text(json.dumps({**cfg, "mm_vision_select_layer": -1}))
+    last = NaVILA.from_pretrained(str(tmp_path), dtype="float32")
+    assert not last.vision.skip_last and last.vision_select_layer == -1
+    last.save_pretrained(tmp_path / "again")
+    assert json.loads((tmp_path / "again" / "config.json").read_text())["mm_vision_select_layer"] == -1
+    for change, match in [
+        ({"mm_vision_select_layer": -3}, r"mm_vision_select_layer must be one of \(-2, -1\), got -3"),
+        ({"mm_vision_select_feature": "patch"}, "mm_vision_select_feature must be 'cls_patch'"),
+        ({"mm_use_im_patch_token": True}, "mm_use_im_patch_token must be false"),
+    ]:
+        path.write_text(json.dumps({**cfg, **change}))
+        with pytest.raises(ValueError, match=match):
+            NaVILA.from_pretrained(str(tmp_path))
+    path.write_text(json.dumps({k: v for k, v in cfg.items() if k != "mm_vision_select_feature"}))
+    with pytest.raises(KeyError, match="mm_vision_select_feature is missing"):
+        NaVILA.from_pretrained(str(tmp_path))
