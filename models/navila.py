@@ -203,12 +203,13 @@ class NaVILA(Backend):
         num_frames: int = 8,
         max_new_tokens: int = 32,
         vision_select_layer: int = -2,
+        vision_attention: str = "sdpa",
     ):
         super().__init__()
         if vision_select_layer not in SELECT_LAYERS:
             raise ValueError(f"vision_select_layer must be one of {SELECT_LAYERS}, got {vision_select_layer!r}")
         self.vision_select_layer = vision_select_layer
-        self.vision = SiglipTower(vision_config, skip_last=vision_select_layer == -2)
+        self.vision = SiglipTower(vision_config, skip_last=vision_select_layer == -2, attention=vision_attention)
         self.mm_projector = DownsampleProjector(vision_config.hidden_size, llm_config.hidden_size)
         self.llm = LlamaForCausalLM(llm_config)
         self.runner = LayerwiseLM(self.llm)

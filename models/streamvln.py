@@ -197,6 +197,7 @@ class StreamVLN(Backend):
         keep_positions: bool = False,
         vision_window: int | None = None,
         stop_bias: float = 0.0,
+        vision_attention: str = "sdpa",
     ):
         super().__init__()
         if spatial_pool not in ("bilinear", "none"):
@@ -204,7 +205,7 @@ class StreamVLN(Backend):
         if prune_at not in ("pre_projector", "post_projector"):
             raise ValueError(f"prune_at must be 'pre_projector' or 'post_projector', got {prune_at!r}")
         self.prune_at = prune_at
-        self.vision = SiglipTower(vision_config, window=vision_window)
+        self.vision = SiglipTower(vision_config, window=vision_window, attention=vision_attention)
         self.mm_projector = nn.Sequential(
             nn.Linear(vision_config.hidden_size, llm_config.hidden_size),
             nn.GELU(),

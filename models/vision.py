@@ -7,6 +7,8 @@ built with the already-truncated depth, so its encoder output is that feature.
 
 from __future__ import annotations
 
+import copy
+
 import functools
 
 import numpy as np
@@ -49,21 +51,31 @@ def window_mask(grid: int, radius: int, dtype: torch.dtype, device=None) -> Tens
         return mask.masked_fill(~near.to(device), torch.finfo(dtype).min)[None, None]
 
 
+ATTENTIONS = ("sdpa", "eager")  # the tower's attention: torch's fused kernel, or the authors' (eager) math
+
+
 class SiglipTower(nn.Module):
     """`SiglipVisionModel` whose encoder output (before `post_layernorm`) is the frame feature;
     `skip_last=True` stops one layer earlier (`hidden_states[-2]` of a stock tower, as NaVILA).
     `window` (patches; None: global attention, as SigLIP) restricts every encoder layer's attention
-    to the patches within that many rows and columns (`window_mask`): tokens that stay local.
+    to the patches within that many rows and columns (`window_mask`): tokens that stay local. `attention`:
+    `sdpa` (default) or `eager`, the authors' SigLIP (in bfloat16 the two differ by about one ulp of a feature).
 
     `encode(pixels, attention=True)` also returns the attention each patch receives in the last
     layer run (mean over heads and queries, VisPruner's SigLIP signal), computed eagerly for that
     layer only.
     """
 
-    def __init__(self, config: SiglipVisionConfig, skip_last: bool = False, window: int | None = None):
+    def __init__(
+        self, config: SiglipVisionConfig, skip_last: bool = False, window: int | None = None, attention: str = "sdpa"
+    ):
         super().__init__()
         if window is not None and (isinstance(window, bool) or not isinstance(window, int) or window < 0):
             raise ValueError(f"vision window must be None or an int >= 0 (patches), got {window!r}")
+        if attention not in ATTENTIONS:
+            raise ValueError(f"vision attention must be one of {', '.join(ATTENTIONS)}, got {attention!r}")
+        config = copy.copy(config)
+        config._attn_implementation = attention
         self.config = config
         self.skip_last = skip_last
         self.window = window

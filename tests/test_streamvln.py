@@ -359,3 +359,24 @@ def test_a_window_opened_off_its_grid_is_counted_as_a_fallback():
     aligned = chunked(tiny(seed=4), 4)
     run(aligned, 24)
     assert aligned.end_episode() == {}
+
+
+@pytest.mark.parametrize("attention", ["sdpa", "eager"])
+def test_the_tower_runs_the_attention_it_is_given_bit_for_bit_in_bfloat16(attention):
+    from transformers import SiglipVisionModel
+
+    m = tiny(seed=2, vision_attention=attention).to(torch.bfloat16)
+    tower = m.vision.vision_tower
+    stock = SiglipVisionModel(tower.config).to(torch.bfloat16).eval()  # the authors' tower runs eager attention
+    stock.load_state_dict(tower.state_dict())
+    assert stock.config._attn_implementation == attention
+    pixels = (torch.rand(2, 3, 384, 384, generator=torch.Generator().manual_seed(0)) * 2 - 1).bfloat16()
+    with torch.no_grad():
+        ours, _ = m.vision.encode(pixels)
+        want = stock(pixel_values=pixels, output_hidden_states=True).hidden_states[-1]
+    assert torch.equal(ours, want)
+
+
+def test_an_unknown_tower_attention_is_named():
+    with pytest.raises(ValueError, match="vision attention must be one of sdpa, eager, got 'flash'"):
+        tiny(vision_attention="flash")

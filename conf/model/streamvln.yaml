@@ -11,3 +11,4 @@ keep_positions: null  # true: pruned tokens keep their unpruned positions | null
 stop_bias: null       # added to the logits of the tokens that begin a STOP while decoding | null: the checkpoint's (0)
 kv_cache: true
 max_new_tokens: 16
+vision_attention: sdpa  # sdpa | eager: the authors' SigLIP attention (their bf16 features, to the ulp)
