@@ -59,7 +59,8 @@ class SiglipTower(nn.Module):
     `skip_last=True` stops one layer earlier (`hidden_states[-2]` of a stock tower, as NaVILA).
     `window` (patches; None: global attention, as SigLIP) restricts every encoder layer's attention
     to the patches within that many rows and columns (`window_mask`): tokens that stay local. `attention`:
-    `sdpa` (default) or `eager`, the authors' SigLIP (in bfloat16 the two differ by about one ulp of a feature).
+    `sdpa` or `eager` (the authors' SigLIP; in bfloat16 the two differ by about one ulp of a feature); None keeps
+    the config's own.
 
     `encode(pixels, attention=True)` also returns the attention each patch receives in the last
     layer run (mean over heads and queries, VisPruner's SigLIP signal), computed eagerly for that
@@ -67,15 +68,20 @@ class SiglipTower(nn.Module):
     """
 
     def __init__(
-        self, config: SiglipVisionConfig, skip_last: bool = False, window: int | None = None, attention: str = "sdpa"
+        self,
+        config: SiglipVisionConfig,
+        skip_last: bool = False,
+        window: int | None = None,
+        attention: str | None = None,
     ):
         super().__init__()
         if window is not None and (isinstance(window, bool) or not isinstance(window, int) or window < 0):
             raise ValueError(f"vision window must be None or an int >= 0 (patches), got {window!r}")
-        if attention not in ATTENTIONS:
-            raise ValueError(f"vision attention must be one of {', '.join(ATTENTIONS)}, got {attention!r}")
-        config = copy.copy(config)
-        config._attn_implementation = attention
+        if attention is not None:
+            if attention not in ATTENTIONS:
+                raise ValueError(f"vision attention must be one of {', '.join(ATTENTIONS)}, got {attention!r}")
+            config = copy.copy(config)
+            config._attn_implementation = attention
         self.config = config
         self.skip_last = skip_last
         self.window = window

@@ -11,6 +11,7 @@ model:
   stop_bias: null
   kv_cache: true
   max_new_tokens: 16
+  vision_attention: sdpa
 env:
   name: miniworld
   max_steps: 120
