@@ -5,10 +5,11 @@ import pytest
 import references as ref
 import torch
 
-from pruners import merge_into_kept
+from pruners import LLMPruner, build_pruner, list_pruners, merge_into_kept
 from pruners.divprune import divprune_select
 from pruners.fastv import fastv_scores, fastv_select
 from pruners.tome import tome_select
+from pruners.types import TokenBatch
 from pruners.visionzip import visionzip_select
 from pruners.vispruner import siglip_attention_scores, vispruner_select
 
@@ -161,3 +162,24 @@ def test_bad_input(gen, call, match):
     f, a = rand(gen, 10, 4), torch.rand(10, generator=gen, dtype=torch.float64)
     with pytest.raises(ValueError, match=match):
         call(f, a)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [p for p in list_pruners() if not isinstance(build_pruner(p), LLMPruner)])
+def test_every_frame_pruner_selects_among_20000_tokens(name):
+    gen = torch.Generator().manual_seed(0)
+    features = torch.randn(1, 20_000, 8, generator=gen)  # a long episode's pooled history, or a larger tower
+    batch = TokenBatch(features, attention=torch.rand(1, 20_000, generator=gen), grid=(100, 200))
+    sel = build_pruner(name, ratio=0.9).select(batch)
+    k = 20_000 if name == "none" else 2_000
+    assert sel.current.shape == (1, k) and sel.current.unique().numel() == k
+
+
+@pytest.mark.parametrize("neighbours", [32, 1])  # 1: most maxima come from the fallback over all of b
+def test_vispruner_matches_the_reference_through_many_passes_and_neighbour_refreshes(neighbours, monkeypatch):
+    from pruners import vispruner
+
+    monkeypatch.setattr(vispruner, "_NEIGHBOURS", neighbours)
+    gen = torch.Generator().manual_seed(1)
+    f, att = torch.randn(800, 24, dtype=torch.float64, generator=gen), torch.rand(800, dtype=torch.float64, generator=gen)
+    assert vispruner_select(f, att, 40).tolist() == ref.vispruner(f.numpy(), att.numpy(), 40)  # 95 passes, 780 -> 20
