@@ -32,9 +32,13 @@ def read_json(path: str | Path) -> dict:
         with opener(path, "rt", encoding="utf-8") as f:
             return json.load(f)
     except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not VLN-CE data (invalid JSON at line {err.lineno}, column {err.colno}: {err.msg})") from None
+        raise ValueError(
+            f"{path}: not VLN-CE data (invalid JSON at line {err.lineno}, column {err.colno}: {err.msg})"
+        ) from None
     except (UnicodeDecodeError, OSError, EOFError) as err:  # not UTF-8; a truncated or non-gzip .gz
-        raise ValueError(f"{path}: cannot be read as {'gzipped ' if path.suffix == '.gz' else ''}JSON ({err})") from None
+        raise ValueError(
+            f"{path}: cannot be read as {'gzipped ' if path.suffix == '.gz' else ''}JSON ({err})"
+        ) from None
 
 
 def load_episodes(

@@ -58,7 +58,9 @@ def build_agent(cfg: DictConfig, device: str | None = None):
     dtype, device = model.pop("dtype"), device or model.pop("device")
     model.pop("device", None)
     if torch.device(device).type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"model.device={device}, but torch {torch.__version__} sees no CUDA device; use model.device=cpu")
+        raise ValueError(
+            f"model.device={device}, but torch {torch.__version__} sees no CUDA device; use model.device=cpu"
+        )
     cls = backend_class(name)
     if checkpoint:
         return cls.from_pretrained(str(project_path(checkpoint)), pruner=pruner, dtype=dtype, device=device, **model)

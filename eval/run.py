@@ -42,7 +42,9 @@ def main(cfg: DictConfig) -> None:
         elif os.environ.get("HYDRA_FULL_ERROR") == "1":
             raise
         else:  # one line; the trace is in failed.txt
-            sys.exit(f"error: {type(err).__name__}: {err}  (traceback: {out / 'failed.txt'}; HYDRA_FULL_ERROR=1 prints it)")
+            sys.exit(
+                f"error: {type(err).__name__}: {err}  (traceback: {out / 'failed.txt'}; HYDRA_FULL_ERROR=1 prints it)"
+            )
 
 
 if __name__ == "__main__":

@@ -65,7 +65,13 @@ class Backend(nn.Module, abc.ABC):
     name: ClassVar[str] = ""  # the registry name, set by `register_backend`
     # the attributes one episode owns (with `runner.next_position`); subclasses add their own
     EPISODE_STATE: ClassVar[tuple[str, ...]] = (
-        "instruction", "step_id", "queue", "frames", "last_call", "last_logits", "fallbacks"
+        "instruction",
+        "step_id",
+        "queue",
+        "frames",
+        "last_call",
+        "last_logits",
+        "fallbacks",
     )
     # attributes filled lazily that are the same for every episode (never swapped)
     MODEL_CACHES: ClassVar[tuple[str, ...]] = ()

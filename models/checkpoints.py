@@ -47,7 +47,9 @@ def read_json_file(path: Path, what: str):
     except UnicodeDecodeError as err:
         raise ValueError(f"{path}: not {what} (not UTF-8 text: {err.reason} at byte {err.start})") from None
     except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not {what} (invalid JSON at line {err.lineno}, column {err.colno}: {err.msg})") from None
+        raise ValueError(
+            f"{path}: not {what} (invalid JSON at line {err.lineno}, column {err.colno}: {err.msg})"
+        ) from None
 
 
 def read_safetensors(folder: str | Path) -> dict[str, Tensor]:
@@ -62,7 +64,9 @@ def read_safetensors(folder: str | Path) -> dict[str, Tensor]:
         shards = sorted(set(data["weight_map"].values()))
         outside = [s for s in shards if not isinstance(s, str) or Path(s).name != s]
         if outside:
-            raise ValueError(f"{index}: shard names must be file names inside the checkpoint folder, got {outside[0]!r}")
+            raise ValueError(
+                f"{index}: shard names must be file names inside the checkpoint folder, got {outside[0]!r}"
+            )
     elif (folder / "model.safetensors").is_file():
         shards = ["model.safetensors"]
     else:

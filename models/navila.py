@@ -139,7 +139,9 @@ def vision_select(cfg: dict, source: str) -> int:
             f"{cfg['mm_vision_select_feature']!r}: 'patch' drops token 0, which the 2 x 2 mlp_downsample grid needs"
         )
     if cfg["mm_use_im_patch_token"] not in (False, None):
-        raise ValueError(f"{source}: mm_use_im_patch_token must be false (no <im_patch> token here), got {cfg['mm_use_im_patch_token']!r}")
+        raise ValueError(
+            f"{source}: mm_use_im_patch_token must be false (no <im_patch> token here), got {cfg['mm_use_im_patch_token']!r}"
+        )
     return int(cfg["mm_vision_select_layer"])
 
 

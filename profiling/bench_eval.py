@@ -132,7 +132,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", default="streamvln", choices=list_backends())
     ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--checkpoint", help="a checkpoint folder (instead of the preset; float32), e.g. zoo/streamvln_zoo_miniworld")
+    ap.add_argument(
+        "--checkpoint", help="a checkpoint folder (instead of the preset; float32), e.g. zoo/streamvln_zoo_miniworld"
+    )
     ap.add_argument("--frames", nargs="+", default=["deferred"], choices=FRAMES, help="frame modes, alternated")
     ap.add_argument("--max-steps", type=int, default=500, help="env step limit")
     ap.add_argument("--threads", type=int, default=1, help="torch and renderer threads (as each eval worker)")

@@ -78,15 +78,28 @@ def table(results: list[tuple[str, dict]]) -> str:
                 "yes" if r["actions"] == base["actions"] else "no",
             ]
         )
-    head = ["setup", "workers x threads", "wall (s)", "steps/s", "ms/step", "speed vs first", "SR / SPL", "same actions"]
+    head = [
+        "setup",
+        "workers x threads",
+        "wall (s)",
+        "steps/s",
+        "ms/step",
+        "speed vs first",
+        "SR / SPL",
+        "same actions",
+    ]
     return "\n".join(markdown_table(head, rows))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--baseline", help="git revision for the `before` setup")
-    ap.add_argument("--setups", nargs="+", default=None, choices=list(SETUPS), help="default: before (with --baseline), after")
-    ap.add_argument("--busy", nargs="*", default=[], choices=list(SETUPS), help="setups to repeat next to a busy process")
+    ap.add_argument(
+        "--setups", nargs="+", default=None, choices=list(SETUPS), help="default: before (with --baseline), after"
+    )
+    ap.add_argument(
+        "--busy", nargs="*", default=[], choices=list(SETUPS), help="setups to repeat next to a busy process"
+    )
     ap.add_argument("--episodes", type=int, default=300, help="episodes of the job (dataset.count, >= 1)")
     args = ap.parse_args()
     setups = args.setups or (["before", "after"] if args.baseline else ["after"])

@@ -181,5 +181,8 @@ def test_vispruner_matches_the_reference_through_many_passes_and_neighbour_refre
 
     monkeypatch.setattr(vispruner, "_NEIGHBOURS", neighbours)
     gen = torch.Generator().manual_seed(1)
-    f, att = torch.randn(800, 24, dtype=torch.float64, generator=gen), torch.rand(800, dtype=torch.float64, generator=gen)
+    f, att = (
+        torch.randn(800, 24, dtype=torch.float64, generator=gen),
+        torch.rand(800, dtype=torch.float64, generator=gen),
+    )
     assert vispruner_select(f, att, 40).tolist() == ref.vispruner(f.numpy(), att.numpy(), 40)  # 95 passes, 780 -> 20

@@ -99,10 +99,14 @@ def test_corrupted_files_are_named(ckpt, tmp_path):
     index = json.loads((tmp_path / "model.safetensors.index.json").read_text())
     index["weight_map"]["lm_head.weight"] = "../elsewhere.safetensors"
     (tmp_path / "model.safetensors.index.json").write_text(json.dumps(index))
-    with pytest.raises(ValueError, match="shard names must be file names inside the checkpoint folder, got '../elsewhere"):
+    with pytest.raises(
+        ValueError, match="shard names must be file names inside the checkpoint folder, got '../elsewhere"
+    ):
         StreamVLN.from_pretrained(str(tmp_path))
     (tmp_path / "model.safetensors.index.json").write_text('{"weight_map": ')
-    with pytest.raises(ValueError, match="model.safetensors.index.json: not a safetensors index .invalid JSON at line 1"):
+    with pytest.raises(
+        ValueError, match="model.safetensors.index.json: not a safetensors index .invalid JSON at line 1"
+    ):
         StreamVLN.from_pretrained(str(tmp_path))
     (tmp_path / "config.json").write_text('{"model_type": "llava_qwen",\n "hidden_size": 8,,}')
     with pytest.raises(ValueError, match="config.json: not a checkpoint config .invalid JSON at line 2, column 19"):

@@ -79,7 +79,9 @@ def test_an_unreachable_goal_is_counted_and_left_out_of_the_means():
     assert agg["success"] == pytest.approx(200 / 3)  # finite everywhere: every episode counts
     assert agg["non_finite"] == {"spl": 1, "navigation_error": 1, "start_goal_distance": 1}
     assert agg["unreachable_goals"] == 1
-    assert standard_errors([*near, {k: far[k] for k in near[0]}])["spl"] == pytest.approx(25.0)  # std 0.354 of 0.5, 1.0 over sqrt(2)
+    assert standard_errors([*near, {k: far[k] for k in near[0]}])["spl"] == pytest.approx(
+        25.0
+    )  # std 0.354 of 0.5, 1.0 over sqrt(2)
 
 
 def test_fastdtw_is_exact_on_short_paths_and_an_upper_bound_on_long_ones():

@@ -41,7 +41,12 @@ def test_corrupt_middle_line_raises(tmp_path):
 
 @pytest.mark.parametrize(
     "line, what",
-    [("42", "a JSON number"), ('{"success": 1}', "missing episode_id, spl"), ('["1"]', "a JSON array"), ("null", "a JSON null")],
+    [
+        ("42", "a JSON number"),
+        ('{"success": 1}', "missing episode_id, spl"),
+        ('["1"]', "a JSON array"),
+        ("null", "a JSON null"),
+    ],
 )
 def test_a_line_that_is_not_a_record_names_the_file_and_the_line(tmp_path, line, what):
     rec = '{"episode_id": "1", "success": 1, "spl": 1}\n'

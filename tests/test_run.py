@@ -276,7 +276,10 @@ def test_a_killed_parallel_run_resumes_to_the_sequential_records(tmp_path):
     cmd = [sys.executable, str(ROOT / "eval" / "run.py"), "env=kinematic", "dataset=r2r_sample", "logger=none"]
     cmd += ["model.checkpoint=null", *settings, "eval.workers=2", f"out_dir={tmp_path / 'two'}"]
     run = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    folder, deadline = tmp_path / "two" / "r2r_sample-kinematic" / "streamvln-preset-tiny" / "ours_r0.9", time.time() + 300
+    folder, deadline = (
+        tmp_path / "two" / "r2r_sample-kinematic" / "streamvln-preset-tiny" / "ours_r0.9",
+        time.time() + 300,
+    )
     while time.time() < deadline and not any(p.read_text().strip() for p in folder.glob("episodes.*.jsonl")):
         time.sleep(0.2)
     run.send_signal(signal.SIGTERM)
@@ -319,7 +322,9 @@ def test_the_thread_plan_never_oversubscribes(monkeypatch):
 def test_scene_chunks_keep_a_scene_together_and_balance_the_workers():
     from eval.loop import scene_chunks
 
-    eps = [Episode(str(i), str(i), f"s{i // 4}", "go", [0, 0, 0], [0, 0, 0, 1], [0, 0, 0], [[0, 0, 0]]) for i in range(12)]
+    eps = [
+        Episode(str(i), str(i), f"s{i // 4}", "go", [0, 0, 0], [0, 0, 0, 1], [0, 0, 0], [[0, 0, 0]]) for i in range(12)
+    ]
     chunks = scene_chunks(eps, workers=1)  # at most 3 a chunk
     assert [[e.episode_id for e in c] for c in chunks] == [["0", "1", "2"], ["3"], ["4", "5", "6"], ["7"],
                                                            ["8", "9", "10"], ["11"]]  # fmt: skip
@@ -372,14 +377,37 @@ def test_run_folders_are_named_by_everything_that_changes_results():
 
     readme = [  # the README's commands, one after another: never one folder
         folder("pruner=ours", "ratio=0.9"),
-        folder("env=habitat", "dataset=r2r", "model.checkpoint=/ckpt/StreamVLN_Video_qwen_1.5_r2r_rxr_envdrop_scalevln", "pruner=ours", "ratio=0.9"),
-        folder("model=navila", "env=habitat", "dataset=rxr", "model.checkpoint=/ckpt/navila-llama3-8b-8f", "pruner=ours", "ratio=0.9"),
-        folder("model=navila", "env=habitat", "dataset=r2r", "model.checkpoint=/ckpt/navila-llama3-8b-8f", "pruner=ours", "ratio=0.9"),
+        folder(
+            "env=habitat",
+            "dataset=r2r",
+            "model.checkpoint=/ckpt/StreamVLN_Video_qwen_1.5_r2r_rxr_envdrop_scalevln",
+            "pruner=ours",
+            "ratio=0.9",
+        ),
+        folder(
+            "model=navila",
+            "env=habitat",
+            "dataset=rxr",
+            "model.checkpoint=/ckpt/navila-llama3-8b-8f",
+            "pruner=ours",
+            "ratio=0.9",
+        ),
+        folder(
+            "model=navila",
+            "env=habitat",
+            "dataset=r2r",
+            "model.checkpoint=/ckpt/navila-llama3-8b-8f",
+            "pruner=ours",
+            "ratio=0.9",
+        ),
     ]
     assert readme[0] == "miniworld_goal-val_unseen-miniworld/streamvln-streamvln_zoo_miniworld/ours_r0.9"
     assert readme[2] == "rxr-val_unseen-habitat/navila-navila-llama3-8b-8f/ours_r0.9"
     assert len(set(readme)) == 4
-    assert folder("keep=72").endswith("/ours_k72") and folder("model.checkpoint=null").split("/")[1] == "streamvln-preset-tiny"
+    assert (
+        folder("keep=72").endswith("/ours_k72")
+        and folder("model.checkpoint=null").split("/")[1] == "streamvln-preset-tiny"
+    )
     assert folder("dataset.split=val_seen") != readme[0] and folder("pruner=divprune").endswith("/divprune_r0.9")
 
 
@@ -388,6 +416,11 @@ def test_the_navila_recipes_are_the_authors_protocol():
         rxr = compose(config_name="config", overrides=["+experiment=navila_rxr"])
         r2r = compose(config_name="config", overrides=["+experiment=navila_r2r"])
         vlnce = compose(config_name="config", overrides=["dataset=rxr"])
-    assert (rxr.model.name, rxr.model.dtype, rxr.env.name, list(rxr.dataset.languages)) == ("navila", "float16", "habitat", ["en-US"])
+    assert (rxr.model.name, rxr.model.dtype, rxr.env.name, list(rxr.dataset.languages)) == (
+        "navila",
+        "float16",
+        "habitat",
+        ["en-US"],
+    )
     assert (r2r.dataset.name, r2r.model.dtype) == ("r2r", "float16")
     assert list(vlnce.dataset.languages) == ["en-US", "en-IN"]  # VLN-CE's English set where VLN-CE is the reference

@@ -21,7 +21,9 @@ from eval.serving.client import EnvRobot, FolderRobot, drive
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--url", default="http://127.0.0.1:8000")
-    p.add_argument("--token", default=os.environ.get("STPRUNE_TOKEN"), help="the server's token (default: $STPRUNE_TOKEN)")
+    p.add_argument(
+        "--token", default=os.environ.get("STPRUNE_TOKEN"), help="the server's token (default: $STPRUNE_TOKEN)"
+    )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--frames", help="folder of PNG / JPEG frames, streamed in name order")
     src.add_argument("--env", choices=["miniworld"], help="embedded environment (its episode gives the instruction)")

@@ -355,7 +355,8 @@ def create_app(backend, options: ServeOptions, info: dict | None = None):
             raise HTTPError(422, f"instruction must be a non-empty string, got {instruction!r:.80}")
         if len(instruction) > options.max_instruction_chars:
             raise HTTPError(
-                422, f"instruction has {len(instruction)} characters; serve.max_instruction_chars is {options.max_instruction_chars}"
+                422,
+                f"instruction has {len(instruction)} characters; serve.max_instruction_chars is {options.max_instruction_chars}",
             )
         try:
             backend.check_instruction(instruction)
