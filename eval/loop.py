@@ -167,13 +167,19 @@ def evaluate(cfg: DictConfig, out: Path) -> dict:
             torch.distributed.destroy_process_group()
 
 
-def setup(cfg: DictConfig, device: str):
-    """The agent and the environment of a run; frames at the model's input size unless the env sets one."""
-    agent = build_agent(cfg, device)
+def env_settings(cfg: DictConfig, agent) -> dict:
+    """The `env` config group as `build_env` takes it: frames at the model's input size unless the env sets one."""
     env_cfg = OmegaConf.to_container(cfg.env, resolve=True)
     if "image_size" in env_cfg and env_cfg["image_size"] is None:
         env_cfg["image_size"] = int(agent.vision.config.image_size)
-    return agent, build_env(env_cfg.pop("name"), **env_cfg), env_cfg.get("image_size")
+    return env_cfg
+
+
+def setup(cfg: DictConfig, device: str):
+    """The agent and the environment of a run."""
+    agent = build_agent(cfg, device)
+    env_cfg = env_settings(cfg, agent)
+    return agent, build_env(env_cfg.pop("name"), **env_cfg)
 
 
 def checkpoint_bytes(cfg: DictConfig) -> int | None:
@@ -265,7 +271,9 @@ def _evaluate(cfg: DictConfig, out: Path, rank: int, world: int) -> dict:
     pending = [e for e in shard(episodes, rank, world) if e.episode_id not in done]
     chunks = scene_chunks(pending, workers)
     workers = min(workers, max(len(chunks), 1))
-    agent, env, image_size = setup(cfg, device)
+    agent = build_agent(cfg, device)  # in this process also for parallel runs: a bad config fails here, once
+    env_cfg = env_settings(cfg, agent)
+    image_size = env_cfg.get("image_size")
     info = {"pruner": cfg.pruner.name, "ratio": cfg.ratio, "model": cfg.model.name, "dataset": cfg.dataset.name}
     info.update(run_info(device), world_size=world, workers=workers, threads=threads, image_size=image_size)
     logger = make_logger(cfg, out, info) if rank == 0 else None
@@ -277,9 +285,10 @@ def _evaluate(cfg: DictConfig, out: Path, rank: int, world: int) -> dict:
         bar = tqdm(total=total, initial=total - len(pending), desc=desc, unit="ep", disable=rank > 0)
         records = list(log.records)
         if workers == 1:
+            env = build_env(env_cfg.pop("name"), **env_cfg)
             finished = ([run_episode(agent, env, e)] for e in pending)
         else:
-            del agent, env  # each worker builds its own
+            del agent  # each worker builds its own agent and env
             finished = _parallel(cfg, device, workers, out, chunks)
         for batch in finished:
             for record in batch:
@@ -307,8 +316,9 @@ def _evaluate(cfg: DictConfig, out: Path, rank: int, world: int) -> dict:
 
 
 def _parallel(cfg: DictConfig, device: str, workers: int, out: Path, chunks: list[list[Episode]]):
-    """The records of `chunks`, a chunk at a time as `workers` spawned processes (one thread each, the run's
-    agent and env each) finish them; every worker also appends its records to its own shard in `out`."""
+    """The records of `chunks`, a chunk at a time as `workers` spawned processes (this process's thread count
+    and the run's agent and env each) finish them; every worker also appends its records to its own shard in
+    `out`."""
     settings = OmegaConf.to_container(cfg, resolve=True)
     threads = torch.get_num_threads()
     with distributed.spawn_pool(workers, _worker_start, (settings, device, threads, str(out))) as pool:
@@ -322,7 +332,7 @@ def _worker_start(settings: dict, device: str, threads: int, out: str) -> None:
     distributed.set_threads(threads)
     cfg = OmegaConf.create(settings)
     torch.manual_seed(cfg.seed)
-    agent, env, _ = setup(cfg, device)
+    agent, env = setup(cfg, device)
     _WORKER.update(agent=agent, env=env, log=RunLog(out, name=f"episodes.worker{os.getpid()}.jsonl"))
 
 
