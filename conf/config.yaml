@@ -26,8 +26,8 @@ run_name: ${run_name:${pruner.name},${ratio},${keep}}
 hydra:
   run:
     dir: ${out_dir}/${run_group}/${run_name}  # e.g. outputs/miniworld_goal-val_unseen-miniworld/streamvln-streamvln_zoo_miniworld/ours_r0.9
-  sweep:
+  sweep:  # one timestamped folder per sweep, one folder per job in it
     dir: ${out_dir}/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${run_group}/${run_name}
+    subdir: ${pruner.name}_r${ratio}
   job:
     chdir: false

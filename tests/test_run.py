@@ -109,8 +109,7 @@ def test_sweep_isolates_a_failing_job(tmp_path):
         f"out_dir={tmp_path}",
     ]
     subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=tmp_path, timeout=600)
-    (sweep,) = (tmp_path / "multirun").iterdir()
-    sweep = sweep / "miniworld_goal-val_unseen-miniworld" / "streamvln-streamvln_zoo_miniworld"
+    (sweep,) = (tmp_path / "multirun").iterdir()  # a sweep of its own: <time>/<pruner>_r<ratio>
     assert json.loads((sweep / "ours_r0.9" / "summary.json").read_text())["episodes"] == 1
     assert json.loads((sweep / "none_r0.9" / "summary.json").read_text())["episodes"] == 1
     assert "ratio must be in [0, 1)" in (sweep / "ours_r1.0" / "failed.txt").read_text()

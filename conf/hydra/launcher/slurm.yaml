@@ -3,7 +3,7 @@
 #   python eval/run.py -m hydra/launcher=slurm hydra.launcher.partition=<partition> \
 #       model.checkpoint=/path/to/StreamVLN model.device=cuda model.dtype=bfloat16 env=habitat dataset=r2r \
 #       pruner=ours,vispruner,divprune,sparsevlm ratio=0.7,0.8,0.9
-# Each job writes its own ${run_group}/${run_name} folder; a rerun of the sweep resumes every job.
+# Each job writes its own ${pruner.name}_r${ratio} folder of the sweep; a rerun of the sweep resumes every job.
 defaults:
   - submitit_slurm
 
