@@ -1,0 +1,115 @@
+"""DART (Wen et al., 2025), "Stop Looking for Important Tokens in Multimodal Language Models: Duplication Matters More"."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ._common import check_tensor, compute_dtype, cosine, topk_lowest_index
+
+
+def _check_int(name: str, value: object, low: int, high: int | None = None) -> int:
+    """Check that `value` is an int in [low, high] (no upper bound when `high` is None)."""
+    rng = f"in [{low}, {high}]" if high is not None else f">= {low}"
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{name} must be an int {rng}, got {value!r}")
+    if value < low or (high is not None and value > high):
+        raise ValueError(f"{name} must be {rng}, got {value}")
+    return value
+
+
+def _check_pivots(pivot_image: object, pivot_text: object) -> tuple[int, int]:
+    pivot_image = _check_int("pivot_image", pivot_image, 0)
+    pivot_text = _check_int("pivot_text", pivot_text, 0)
+    if pivot_image + pivot_text < 1:
+        raise ValueError(f"pivot_image + pivot_text must be >= 1, got {pivot_image} + {pivot_text}")
+    return pivot_image, pivot_text
+
+
+def dart_token_topk(keep: int, pivot_image: int = 4, pivot_text: int = 4) -> int:
+    """DART's per-pivot count for a budget of `keep` image tokens: `keep // (pivot_image + pivot_text)`.
+
+    729 -> 218 / 146 / 72 gives 27 / 18 / 9, so `dart_select` keeps 220 / 148 / 76 tokens (the
+    `pivot_image` pivots come on top). Upstream: official `max_num_trunction // 8` (default 128 -> 16),
+    LightCompress `int(N * (1 - ratio) / 8)`. A keep below `pivot_image + pivot_text` gives 0 (only
+    the image pivots are kept).
+    """
+    pivot_image, pivot_text = _check_pivots(pivot_image, pivot_text)
+    return _check_int("keep", keep, 1) // (pivot_image + pivot_text)
+
+
+def dart_select(
+    hidden: Tensor,
+    keys: Tensor,
+    image_start: int,
+    image_len: int,
+    token_topk: int,
+    pivot_image: int = 4,
+    pivot_text: int = 4,
+) -> Tensor:
+    """Duplication-aware selection: keep the image tokens least similar to a few pivot tokens.
+
+    hidden `(L, D)`: the LLM's final norm applied to the input of layer K; keys `(L, Dk)`: layer
+    K-1's post-RoPE keys, heads concatenated. The image is `[image_start, image_start + image_len)`,
+    the text every position after it. Returns `(pivot_image + (pivot_image + pivot_text) *
+    token_topk,)` long kept image positions relative to `image_start`, ascending.
+
+    Pivots: the `pivot_image` image and the `pivot_text` text positions with the largest key L1 norm
+    `n_i = sum_d |keys_id|` (descending, ties to the lowest position). The image pivots are kept
+    and leave the candidate pool `C` (the other image positions). Then, for each pivot `p` in the
+    iteration order of the CPython set `set(image_pivots + text_pivots)` of absolute positions
+    (upstream quirk, kept: ints iterate by `position mod table size`, 32 slots for 8 pivots, with
+    probing, so the order depends on `image_start` and is in general neither the insertion nor the
+    ascending order), the
+    `token_topk` candidates with the smallest `cos(hidden_p, hidden_i)`, i in C, are kept and leave
+    C (ties to the lowest position; a zero vector has cosine 0). Text pivots are not returned.
+
+    Raises `ValueError` when the pool is too small, `image_len - pivot_image < (pivot_image +
+    pivot_text) * token_topk`, or there are fewer than `pivot_text` text positions (upstream's
+    `topk` crashes in both cases). `token_topk = 0` keeps the image pivots only.
+
+    Differences from upstream (ZichenWen1/DART, ModelTC/LightCompress `dart.py`): ties go to the
+    lowest position (upstream: whatever `torch.topk` returns), and cosines within 64 ulps of 1
+    count as 1 (`_common.snap_`); fp16/bf16 inputs are computed in
+    float32 (upstream: in the model dtype); norms below 1e-8 are not clamped to 1e-8
+    (`F.cosine_similarity`'s eps); one sample, no batch dimension (upstream reads batch row 0).
+    """
+    check_tensor("hidden", hidden, 2, "(L, D)")
+    check_tensor("keys", keys, 2, "(L, Dk)")
+    if hidden.dim() != 2 or keys.dim() != 2 or keys.shape[0] != hidden.shape[0]:
+        raise ValueError(
+            f"hidden (L, D) and keys (L, Dk) must be 2-D with the same L, got {tuple(hidden.shape)} "
+            f"and {tuple(keys.shape)}"
+        )
+    length = hidden.shape[0]
+    image_start = _check_int("image_start", image_start, 0, length - 1)
+    image_len = _check_int("image_len", image_len, 1, length - image_start)
+    pivot_image, pivot_text = _check_pivots(pivot_image, pivot_text)
+    text_start = image_start + image_len
+    if pivot_image > image_len:
+        raise ValueError(f"pivot_image must be in [0, {image_len}] (image_len), got {pivot_image}")
+    if pivot_text > length - text_start:
+        raise ValueError(
+            f"pivot_text must be in [0, {length - text_start}] (the text positions after the image), got {pivot_text}"
+        )
+    token_topk = _check_int("token_topk", token_topk, 0)
+    pool, need = image_len - pivot_image, (pivot_image + pivot_text) * token_topk
+    if pool < need:
+        raise ValueError(
+            f"token_topk = {token_topk} needs (pivot_image + pivot_text) * token_topk = {need} candidates but the "
+            f"pool has image_len - pivot_image = {pool}; token_topk must be in [0, {pool // (pivot_image + pivot_text)}]"
+        )
+
+    dt = compute_dtype(hidden, keys)
+    norm = keys.to(dt).abs().sum(dim=-1)  # (L,) key L1 norms
+    image_pivots = topk_lowest_index(norm[image_start:text_start], pivot_image)  # (pivot_image,) relative
+    text_pivots = topk_lowest_index(norm[text_start:], pivot_text) + text_start  # (pivot_text,) absolute
+    order = list(set((image_pivots + image_start).tolist() + text_pivots.tolist()))
+    sim = cosine(hidden[order].to(dt), hidden[image_start:text_start].to(dt))  # (P, image_len)
+
+    kept = torch.zeros(image_len, dtype=torch.bool, device=hidden.device)  # kept = out of the pool
+    kept[image_pivots] = True
+    for row in sim:
+        pick = topk_lowest_index(-row.masked_fill(kept, float("inf")), token_topk)  # smallest cosines
+        kept[pick] = True
+    return kept.nonzero().squeeze(-1)
