@@ -62,6 +62,8 @@ def build_agent(cfg: DictConfig, device: str | None = None):
             f"model.device={device}, but torch {torch.__version__} sees no CUDA device; use model.device=cpu"
         )
     cls = backend_class(name)
+    if "vision_tower" in model and not checkpoint:
+        raise ValueError("model.vision_tower names the tower of a checkpoint: set model.checkpoint too, or drop it")
     if checkpoint:
         return cls.from_pretrained(str(project_path(checkpoint)), pruner=pruner, dtype=dtype, device=device, **model)
     return cls.from_preset(preset, seed=cfg.seed, pruner=pruner, **model).to(device)

@@ -141,10 +141,26 @@ def load_strict(module: nn.Module, state: dict[str, Tensor], source: str, ignore
     module.load_state_dict(state, strict=False, assign=any(p.is_meta for p in module.parameters()))
 
 
-def infer_siglip(tensors: dict[str, Tensor], prefix: str, known: dict) -> dict:
-    """SigLIP vision config fields from the weights under `prefix` (hub names carry no sizes).
-    The head count and the image size (384 for 27 patches of 14) are not in the weights: they come
-    from `known` (`num_attention_heads`, `image_size`), else 64-dim heads and `patches * patch`."""
+# SigLIP config fields a released tower config may omit: the defaults of transformers' `SiglipVisionConfig` and
+# of the authors' own `SigLipVisionConfig` (LLaVA-NeXT `siglip_encoder.py`), which read the same file
+SIGLIP_DEFAULTS = {"layer_norm_eps": 1e-6, "hidden_act": "gelu_pytorch_tanh"}
+
+
+def read_tower_config(folder: str | Path) -> dict:
+    """The vision settings in a SigLIP tower folder's config.json (a full SigLIP config's `vision_config`)."""
+    cfg = read_config(folder)
+    if cfg.get("model_type") == "siglip":
+        cfg = cfg.get("vision_config")
+        if not isinstance(cfg, dict):
+            raise ValueError(f"{Path(folder) / 'config.json'}: a 'siglip' config needs a 'vision_config' object")
+    return cfg
+
+
+def siglip_settings(tensors: dict[str, Tensor], prefix: str, settings: dict, source: str) -> dict:
+    """`SiglipVisionConfig` fields for the weights under `prefix`: the sizes come from the weights and
+    must agree with `settings` (a tower config: its depth may count the one layer the release drops);
+    the head count and the image size are not in the weights and must be in `settings`; the layer-norm
+    eps and activation default as `SIGLIP_DEFAULTS`. Errors name `source` (where `settings` came from)."""
     patch = tensors[prefix + "embeddings.patch_embedding.weight"]  # (D, 3, p, p)
     pos = tensors[prefix + "embeddings.position_embedding.weight"]  # (N, D)
     layers = {
@@ -152,21 +168,31 @@ def infer_siglip(tensors: dict[str, Tensor], prefix: str, known: dict) -> dict:
         for k in tensors
         if k.startswith(prefix + "encoder.layers.")
     }
-    hidden, patch_size = patch.shape[0], patch.shape[-1]
     side = round(pos.shape[0] ** 0.5)
-    image_size = known.get("image_size", side * patch_size)
-    if image_size // patch_size != side:
-        raise ValueError(
-            f"image_size {image_size} with patch {patch_size} does not give the checkpoint's {side}x{side} grid"
-        )
-    return dict(
-        hidden_size=hidden,
-        patch_size=patch_size,
-        image_size=image_size,
-        num_hidden_layers=max(layers) + 1,
+    weights = dict(
+        hidden_size=patch.shape[0],
+        patch_size=patch.shape[-1],
         intermediate_size=tensors[prefix + "encoder.layers.0.mlp.fc1.weight"].shape[0],
-        num_attention_heads=known.get("num_attention_heads", max(1, hidden // 64)),
+        num_hidden_layers=max(layers) + 1,
     )
+    for key, value in weights.items():
+        given = settings.get(key)
+        allowed = (value, value + 1) if key == "num_hidden_layers" else (value,)
+        if given is not None and given not in allowed:
+            raise ValueError(f"{source}: {key} is {given!r}, but the checkpoint's weights have {value}")
+    missing = [k for k in ("num_attention_heads", "image_size") if k not in settings]
+    if missing:
+        raise ValueError(f"{source}: no {' or '.join(missing)} (not in the weights); the tower config must give them")
+    heads, image_size = settings["num_attention_heads"], settings["image_size"]
+    if not isinstance(heads, int) or heads < 1 or weights["hidden_size"] % heads:
+        raise ValueError(f"{source}: num_attention_heads {heads!r} must divide hidden_size {weights['hidden_size']}")
+    if not isinstance(image_size, int) or image_size // weights["patch_size"] != side:
+        raise ValueError(
+            f"{source}: image_size {image_size!r} with patch {weights['patch_size']} does not give the weights' "
+            f"{side}x{side} grid"
+        )
+    extra = {k: settings.get(k, v) for k, v in SIGLIP_DEFAULTS.items()}
+    return {**weights, "num_attention_heads": heads, "image_size": image_size, **extra}
 
 
 def fill_unused_norms(module: nn.Module, dtype: torch.dtype) -> None:

@@ -29,7 +29,14 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from transformers import DynamicCache, PreTrainedTokenizerBase, Qwen2Config, Qwen2ForCausalLM, SiglipVisionConfig
+from transformers import (
+    DynamicCache,
+    GenerationConfig,
+    PreTrainedTokenizerBase,
+    Qwen2Config,
+    Qwen2ForCausalLM,
+    SiglipVisionConfig,
+)
 
 from pruners import LLMPruner, Pruner, TokenBatch, build_pruner
 
@@ -37,13 +44,16 @@ from .base import Backend, CallRecord, register_backend
 from .checkpoints import (
     dtype_of,
     fill_unused_norms,
-    infer_siglip,
     load_strict,
     materialize_buffers,
     read_config,
+    read_json_file,
     read_safetensors,
+    read_tower_config,
     remap,
+    SIGLIP_DEFAULTS,
     seeded,
+    siglip_settings,
     write_safetensors,
 )
 from .compat import RELEASED_SIGLIP_PREFIX, config_value, siglip_key_prefix
@@ -113,9 +123,18 @@ CHECKPOINT_PREFIXES = [
     ("model.", "llm.model."),
     ("lm_head.", "llm.lm_head."),
 ]
+# the tower settings a hub id stands for (its config.json), for checkpoints whose `mm_vision_tower` is that id
 KNOWN_TOWERS = {
-    "google/siglip-so400m-patch14-384": {"num_attention_heads": 16, "image_size": 384}
-}  # not in the weights
+    "google/siglip-so400m-patch14-384": dict(
+        hidden_size=1152,
+        intermediate_size=4304,
+        num_hidden_layers=27,
+        num_attention_heads=16,
+        image_size=384,
+        patch_size=14,
+    )
+}
+TOWER_FOLDER = "siglip_vision_tower"  # the tower folder `save_pretrained` writes for the authors' loader
 QWEN_FIELDS = (
     "hidden_size",
     "intermediate_size",
@@ -127,7 +146,14 @@ QWEN_FIELDS = (
     "rope_theta",
     "rms_norm_eps",
     "tie_word_embeddings",
+    "hidden_act",
 )
+# required besides QWEN_FIELDS: every released config.json has them and the authors' code reads them
+REQUIRED_FIELDS = ("mm_vision_tower", "mm_projector_type", "mm_spatial_pool_mode")
+# this project's fields; the releases have none of them, and then the authors' behaviour holds (their eval's
+# `--num_history 8`, 32-step windows `--num_frames 32`, tokens renumbered, global tower attention, no logit
+# bias). A config with any of them (one this project wrote) must have all.
+PROJECT_FIELDS = {"num_history": 8, "window": 32, "keep_positions": False, "vision_window": None, "stop_bias": 0.0}
 TOKENIZER_HELP = (
     "StreamVLN's v1_3 release ships no tokenizer: copy tokenizer.json, tokenizer_config.json, vocab.json, "
     "merges.txt, added_tokens.json and special_tokens_map.json from lmms-lab/LLaVA-Video-7B-Qwen2 into the folder"
@@ -161,6 +187,44 @@ def chat(role: str, content: str) -> str:
 def history_indices(step: int, num_history: int) -> list[int]:
     """Frames shown as memory on a window's first call at `step`: `range(0, step, max(step // n, 1))`."""
     return list(range(0, step, max(step // num_history, 1))) if step > 0 else []
+
+
+def tower_settings(cfg: dict, path: str | Path, vision_tower: str | None = None) -> tuple[dict, str]:
+    """The SigLIP tower's settings and the file (or id) they come from. `vision_tower`, else the config's
+    `mm_vision_tower`, names the tower: a folder with a config.json (as the authors' loader reads it: a path,
+    relative to the working directory; then the folder of that name inside the checkpoint, where
+    `save_pretrained` writes it), else a hub id of `KNOWN_TOWERS`, else (for `mm_vision_tower` only) the
+    config's own `vision_config`. Anything else raises: the head count and input size are never guessed."""
+    name = vision_tower or cfg["mm_vision_tower"]
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{Path(path) / 'config.json'}: mm_vision_tower must name the SigLIP tower, got {name!r}")
+    for folder in (Path(name), Path(path) / Path(name).name):
+        if (folder / "config.json").is_file():
+            return read_tower_config(folder), str(folder / "config.json")
+    if name in KNOWN_TOWERS:
+        return KNOWN_TOWERS[name], f"the known config of {name}"
+    if vision_tower is None and isinstance(cfg.get("vision_config"), dict):
+        return cfg["vision_config"], f"{Path(path) / 'config.json'} vision_config"
+    field = "vision_tower" if vision_tower else f"{Path(path) / 'config.json'}: mm_vision_tower"
+    raise ValueError(
+        f"{field} {name!r} is neither a SigLIP folder with a config.json (looked in {Path(name)} and "
+        f"{Path(path) / Path(name).name}) nor a known hub id ({', '.join(KNOWN_TOWERS)}); pass "
+        "vision_tower=<the tower folder> (model.vision_tower=...)"
+    )
+
+
+def eos_ids(cfg: dict, path: str | Path) -> set[int]:
+    """The checkpoint's end-of-sequence ids, read as transformers' `generate` reads them:
+    `generation_config.json` if the folder has one, else config.json's `eos_token_id` (an int or a list)."""
+    gen = Path(path) / "generation_config.json"
+    source, where = (read_json_file(gen, "a generation config"), gen) if gen.is_file() else (cfg, "config.json")
+    ids = source.get("eos_token_id") if isinstance(source, dict) else None
+    ids = [] if ids is None else [ids] if isinstance(ids, int) else ids
+    if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in ids):
+        raise ValueError(
+            f"{where}: eos_token_id must be a token id or a list of them, got {source.get('eos_token_id')!r}"
+        )
+    return set(ids)
 
 
 @dataclass
@@ -221,7 +285,6 @@ class StreamVLN(Backend):
         self.spatial_pool, self.num_history, self.window_size = spatial_pool, num_history, window
         self.max_new_tokens, self.kv_cache, self.keep_positions = max_new_tokens, kv_cache, bool(keep_positions)
         self.set_pruner(pruner or build_pruner("none"))
-        self.tower_name = "stprune/siglip"  # `mm_vision_tower` of a saved checkpoint
         self.grid = vision_config.image_size // vision_config.patch_size
         self.frames = FrameCache(self._encode, vision_config.image_size)
         self.reset("")
@@ -254,7 +317,6 @@ class StreamVLN(Backend):
         llm = Qwen2Config(**{**llm_kw, **spec["llm"], **(llm or {})}, tie_word_embeddings=False)
         with seeded(seed):
             model = cls(vision, llm, tokenizer, pruner=pruner, **kwargs).eval()
-        model.tower_name = f"stprune/siglip-{preset}"
         return model
 
     @classmethod
@@ -264,36 +326,55 @@ class StreamVLN(Backend):
         pruner: Pruner | None = None,
         dtype: str | torch.dtype = "bfloat16",
         device: str = "cpu",
+        vision_tower: str | None = None,
         **kwargs,
     ) -> "StreamVLN":
         """Load a released StreamVLN folder (config.json with `model_type: llava_qwen`, safetensors
         with `model.vision_tower.vision_tower.vision_model.*`, `model.mm_projector.{0,2}.*`,
-        `model.layers.*`, `lm_head.*`, and the Qwen2 tokenizer files) without hub access."""
+        `model.layers.*`, `lm_head.*`, and the Qwen2 tokenizer files) without hub access.
+
+        Every field the releases carry is required (`QWEN_FIELDS`, `REQUIRED_FIELDS`); `PROJECT_FIELDS`
+        take the authors' defaults when all are absent. The tower's settings come from `tower_settings`
+        (`vision_tower`: a SigLIP folder or hub id in place of `mm_vision_tower`, as the authors'
+        `--vision_tower_path`). Decoding stops at `<|im_end|>` and at the checkpoint's eos ids
+        (`generation_config.json`, else config.json)."""
         from transformers import AutoTokenizer
 
         cfg = read_config(path)
+        source = f"{Path(path) / 'config.json'}"
         if cfg.get("model_type") != "llava_qwen":
-            raise ValueError(f"{path}/config.json: model_type must be 'llava_qwen', got {cfg.get('model_type')!r}")
-        if cfg.get("mm_projector_type", "mlp2x_gelu") != "mlp2x_gelu":
-            raise ValueError(f"{path}: mm_projector_type must be 'mlp2x_gelu', got {cfg['mm_projector_type']!r}")
+            raise ValueError(f"{source}: model_type must be 'llava_qwen', got {cfg.get('model_type')!r}")
+        missing = [k for k in (*QWEN_FIELDS, *REQUIRED_FIELDS) if k not in cfg]
+        if missing:
+            raise ValueError(
+                f"{source}: missing field(s) {', '.join(missing)} (every released StreamVLN config has them)"
+            )
+        if cfg["mm_projector_type"] != "mlp2x_gelu":
+            raise ValueError(f"{source}: mm_projector_type must be 'mlp2x_gelu', got {cfg['mm_projector_type']!r}")
+        if cfg.get("use_sliding_window"):
+            raise ValueError(f"{source}: use_sliding_window true is not supported (the releases use full attention)")
+        own = [k for k in PROJECT_FIELDS if k in cfg]
+        if own and len(own) < len(PROJECT_FIELDS):
+            absent = [k for k in PROJECT_FIELDS if k not in cfg]
+            raise ValueError(
+                f"{source}: has this project's field(s) {', '.join(own)} but not {', '.join(absent)}; a checkpoint "
+                "written by this project has all of them, a released one none"
+            )
         tensors = read_safetensors(path)
         vprefix = "model.vision_tower.vision_tower.vision_model."
         if vprefix + "embeddings.patch_embedding.weight" not in tensors:
             raise KeyError(f"checkpoint {path} has no vision tower weights (expected keys {vprefix}*)")
-        known = {**KNOWN_TOWERS.get(cfg.get("mm_vision_tower"), {}), **cfg.get("vision_config", {})}
-        vision = SiglipVisionConfig(**infer_siglip(tensors, vprefix, known), vision_use_head=False, layer_norm_eps=1e-6)
-        llm = Qwen2Config(**{k: cfg[k] for k in QWEN_FIELDS if k in cfg})
+        settings, where = tower_settings(cfg, path, vision_tower)
+        vision = SiglipVisionConfig(**siglip_settings(tensors, vprefix, settings, where), vision_use_head=False)
+        llm = Qwen2Config(**{k: cfg[k] for k in QWEN_FIELDS})
         try:
             tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
         except (OSError, ValueError) as err:
             raise FileNotFoundError(f"no tokenizer in {path}: {TOKENIZER_HELP}") from err
-        pool = cfg.get("mm_spatial_pool_mode", "bilinear")
+        pool = cfg["mm_spatial_pool_mode"]
         kwargs.setdefault("spatial_pool", "none" if pool is None else pool)
-        kwargs.setdefault("num_history", cfg.get("num_history", 8))
-        kwargs.setdefault("window", cfg.get("window", 32))
-        kwargs.setdefault("keep_positions", cfg.get("keep_positions", False))
-        kwargs.setdefault("vision_window", cfg.get("vision_window"))
-        kwargs.setdefault("stop_bias", cfg.get("stop_bias", 0.0))
+        for key, default in PROJECT_FIELDS.items():
+            kwargs.setdefault(key, cfg.get(key, default))
         with torch.device("meta"):
             model = cls(vision, llm, tokenizer, pruner=pruner, **kwargs)
         dt = dtype_of(dtype)
@@ -301,7 +382,7 @@ class StreamVLN(Backend):
         load_strict(model, state, path, ignore_missing=("post_layernorm.weight", "post_layernorm.bias"))
         fill_unused_norms(model, dt)
         materialize_buffers(model)
-        model.tower_name = cfg.get("mm_vision_tower") or model.tower_name
+        model.stop_ids |= eos_ids(cfg, path)
         return model.to(device).eval()
 
     def checkpoint_state(self) -> dict[str, Tensor]:
@@ -310,21 +391,26 @@ class StreamVLN(Backend):
         return remap({k: v.detach() for k, v in self.state_dict().items()}, inverse)
 
     def save_pretrained(self, folder: str | Path, max_shard_bytes: int = 2**30, tower: str | None = None) -> None:
-        """Write the weights, config and the offline tokenizer in the released StreamVLN layout; `tower` is
-        `mm_vision_tower` (default: the loaded checkpoint's, or `stprune/siglip-<preset>`). `window` (steps per
-        window, 32 when absent, as released), `keep_positions` (false when absent), `vision_window` (null when
-        absent: global attention) and `stop_bias` (the decoding's STOP logit bias, 0 when absent) are this
-        project's fields."""
+        """Write the weights, config, generation config and the offline tokenizer in the released StreamVLN
+        layout, readable by the authors' loader as it is. `tower` is `mm_vision_tower`; by default the tower
+        folder `siglip_vision_tower/` is written too (SigLIP config and weights, one layer deeper than the
+        model: the authors' loader drops the last) and `mm_vision_tower` is its absolute path (their loader
+        resolves it from its working directory; `from_pretrained` also finds it in a moved checkpoint).
+        `vision_config` repeats the tower settings; `PROJECT_FIELDS` are this project's fields."""
         folder = Path(folder)
         llm, vision = self.llm.config, self.vision.config
+        settings = {k: getattr(vision, k) for k in (*KNOWN_TOWERS[next(iter(KNOWN_TOWERS))], *SIGLIP_DEFAULTS)}
+        if tower is None:
+            tower = str((folder / TOWER_FOLDER).resolve())
+            self.save_tower(folder / TOWER_FOLDER, settings)
         config = {
             "architectures": ["LlavaQwenForCausalLM"],
             "model_type": "llava_qwen",
             **{k: config_value(llm, k) for k in QWEN_FIELDS},
-            "hidden_act": "silu",
+            "eos_token_id": self.end_id,
             "torch_dtype": "float32",
-            "mm_vision_tower": tower or self.tower_name,
-            "vision_config": {"num_attention_heads": vision.num_attention_heads, "image_size": vision.image_size},
+            "mm_vision_tower": tower,
+            "vision_config": settings,
             "mm_hidden_size": vision.hidden_size,
             "mm_projector_type": "mlp2x_gelu",
             "mm_spatial_pool_mode": self.spatial_pool,
@@ -346,7 +432,35 @@ class StreamVLN(Backend):
         }
         write_safetensors(self.checkpoint_state(), folder, max_shard_bytes)
         (folder / "config.json").write_text(json.dumps(config, indent=2))
+        GenerationConfig(eos_token_id=sorted(self.stop_ids), pad_token_id=self.tokenizer.pad_token_id).save_pretrained(
+            folder
+        )
         build_tiny_tokenizer().save_pretrained(folder)
+
+    def save_tower(self, folder: Path, settings: dict) -> None:
+        """The SigLIP tower folder the authors' loader reads before it drops the tower's last layer: config and
+        weights with one layer more than this model's (a copy of its last, never run)."""
+        prefix = "model.vision_tower.vision_tower."
+        state = {k[len(prefix) :]: v for k, v in self.checkpoint_state().items() if k.startswith(prefix)}
+        last = settings["num_hidden_layers"] - 1
+        layer = f"{RELEASED_SIGLIP_PREFIX}encoder.layers.{last}."
+        state.update(
+            {
+                k.replace(layer, f"{RELEASED_SIGLIP_PREFIX}encoder.layers.{last + 1}."): v.clone()
+                for k, v in state.items()
+                if k.startswith(layer)
+            }
+        )
+        config = {
+            "architectures": ["SiglipVisionModel"],
+            "model_type": "siglip_vision_model",
+            **settings,
+            "num_hidden_layers": last + 2,
+            "num_channels": 3,
+        }
+        folder.mkdir(parents=True, exist_ok=True)
+        write_safetensors(state, folder)
+        (folder / "config.json").write_text(json.dumps(config, indent=2))
 
     def set_pruner(self, pruner: Pruner) -> None:
         """Use `pruner` from the next call on (weights and caches are untouched)."""

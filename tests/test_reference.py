@@ -63,6 +63,16 @@ def test_nothing_is_shown_for_another_agent_other_episodes_or_a_keep_budget(tmp_
     assert rows[1]["SR"] == (30.0, 2.0)
 
 
+def test_a_setting_added_later_with_a_null_default_keeps_a_recipe_valid(tmp_path):
+    cfg = config("ratio=0.9")
+    res = results(tmp_path, cfg)
+    old = yaml.safe_load((res / "bench" / "recipe.yaml").read_text())
+    del old["model"]["vision_tower"]  # a recipe written before the setting existed
+    (res / "bench" / "recipe.yaml").write_text(yaml.safe_dump(old))
+    assert known_rows(cfg, 3, res) is not None
+    assert known_rows(config("ratio=0.9", "model.vision_tower=elsewhere"), 3, res) is None
+
+
 def test_the_shipped_results_name_the_default_job():
     cfg = config()
     table, rows = known_rows(cfg, 300)

@@ -231,6 +231,8 @@ def test_null_backend_settings_take_the_checkpoints_or_presets_own(tmp_path):
     assert (from_ckpt.spatial_pool, zoo.spatial_pool, tiny.spatial_pool) == ("none", "none", "bilinear")
     assert (from_ckpt.window_size, zoo.window_size, tiny.window_size) == (4, 4, 32)
     assert build_agent(config("model.spatial_pool=none", "pruner=none")).spatial_pool == "none"
+    with pytest.raises(ValueError, match="model.vision_tower names the tower of a checkpoint"):
+        build_agent(config("model.checkpoint=null", "model.vision_tower=/towers/siglip", "pruner=none"))
 
 
 def test_the_source_commit_comes_from_git_or_from_an_archive_export(tmp_path):

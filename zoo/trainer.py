@@ -678,7 +678,7 @@ class TrainingRun:
         save = cfg.keep == "last" or srs[-1] >= max(srs)
         weights = {k: v.detach().clone() for k, v in policy.state_dict().items()}  # never changed in place
         if save:
-            policy.save_pretrained(out)
+            policy.save_pretrained(out, tower=f"stprune/siglip-{cfg.preset}")  # its settings in vision_config
             self.kept_state.clear()
             self.kept_state.update(weights)
         kept = len(rounds) - 1 if save else report["stages"][index]["kept_round"]

@@ -2,8 +2,9 @@
 where a results folder holds them.
 
 A results folder qualifies when its `recipe.yaml` (the resolved `model`, `env` and `dataset` settings of its
-runs, written by `tools/embedded_benchmark.py`) equals the run's, and its `table1.csv` has complete rows over
-as many episodes as the run finished.
+runs, written by `tools/embedded_benchmark.py`) equals the run's, null entries aside (null is a setting's
+default, so a setting added later with a null default leaves older recipes valid), and its `table1.csv` has
+complete rows over as many episodes as the run finished.
 """
 
 from __future__ import annotations
@@ -27,13 +28,18 @@ def recipe(cfg: DictConfig) -> dict:
     return {k: OmegaConf.to_container(cfg[k], resolve=True) for k in SECTIONS}
 
 
+def settled(settings: dict) -> dict:
+    """`settings` without its null entries (at every level): what a recipe comparison looks at."""
+    return {k: settled(v) if isinstance(v, dict) else v for k, v in settings.items() if v is not None}
+
+
 def known_rows(cfg: DictConfig, episodes: int, results: Path = ROOT / "results") -> tuple[Path, list[dict]] | None:
     """`(table1.csv, rows)` of the first results folder whose recipe matches `cfg`: the unpruned run and random
     at `cfg.ratio` (when the run sets no `keep`), each `{"label", "SR": (mean, stderr), "SPL": ...}`; None
     when no folder holds them."""
     for path in sorted(Path(results).glob("*/recipe.yaml")):
         table = path.parent / "table1.csv"
-        if not table.exists() or yaml.safe_load(path.read_text()) != recipe(cfg):
+        if not table.exists() or settled(yaml.safe_load(path.read_text())) != settled(recipe(cfg)):
             continue
         with open(table, newline="") as f:
             rows = [r for r in csv.DictReader(f) if r["status"] == "complete" and r["episodes"] == str(episodes)]
