@@ -75,8 +75,11 @@ def ref_prefill(attn, key_set, global_thr=1.0, individual_thr=0.0):
     col = [sum(a[q][i] for q in range(t)) for i in range(v)]
     total = sum(col)
     keys = set(int(s) for s in key_set)
-    kept = [i for i in range(v) if not (col[i] < total * global_thr and max(a[q][i] for q in range(t)) < individual_thr)
-            or i in keys]
+    kept = [
+        i
+        for i in range(v)
+        if not (col[i] < total * global_thr and max(a[q][i] for q in range(t)) < individual_thr) or i in keys
+    ]
     return kept, [p for p, i in enumerate(kept) if i in keys]
 
 
@@ -154,7 +157,7 @@ def test_spatial_merged_token_is_window_mean_and_rest_unchanged(gen):
     for pos in range(2):
         last = int(kept[pos])
         r, c = divmod(last, 6)
-        window = grid[r - 1:r + 1, c - 1:c + 1].flatten()
+        window = grid[r - 1 : r + 1, c - 1 : c + 1].flatten()
         assert torch.allclose(tokens[pos], x[window].mean(0), rtol=0, atol=1e-14)
     assert torch.equal(tokens[2:], x[kept[2:]])
     assert kept[2:].tolist() == sorted(kept[2:].tolist())
@@ -165,7 +168,7 @@ def test_spatial_constant_windows_tie_to_lowest_window(gen):
     x = v[torch.randint(0, 4, (12, 12), generator=gen)]  # random tokens
     const = [(0, 1), (1, 2), (2, 0), (3, 3)]
     for gi, gj in const:
-        x[gi * 3:(gi + 1) * 3, gj * 3:(gj + 1) * 3] = v[(gi + gj) % 4]  # score exactly 1
+        x[gi * 3 : (gi + 1) * 3, gj * 3 : (gj + 1) * 3] = v[(gi + gj) % 4]  # score exactly 1
     x = x.reshape(144, 16)
     kept, _ = mustdrop_spatial_merge(x, threshold=1.0)
     order = sorted(gi * 4 + gj for gi, gj in const)
@@ -195,15 +198,25 @@ def test_spatial_zero_vectors_and_duplicates(gen):
     assert kept[:3].tolist() == [2 * 27 + 2, 2 * 27 + 5, 2 * 27 + 8]  # first windows by index
 
 
-@pytest.mark.parametrize("grid, window, keep", [
-    ((1, 2), (1, 2), 1), ((3, 3), (3, 3), 1), ((2, 2), (2, 2), 1), ((4, 6), (2, 3), 14), ((4, 6), (2, 3), 4),
-    ((6, 4), (3, 1), 10), ((27, 27), (1, 3), 300), ((8, 8), (2, 2), 16),
-])
+@pytest.mark.parametrize(
+    "grid, window, keep",
+    [
+        ((1, 2), (1, 2), 1),
+        ((3, 3), (3, 3), 1),
+        ((2, 2), (2, 2), 1),
+        ((4, 6), (2, 3), 14),
+        ((4, 6), (2, 3), 4),
+        ((6, 4), (3, 1), 10),
+        ((27, 27), (1, 3), 300),
+        ((8, 8), (2, 2), 16),
+    ],
+)
 def test_spatial_other_grids_and_smallest_budget(gen, grid, window, keep):
     x = torch.randn(grid[0] * grid[1], 6, generator=gen, dtype=torch.float64)
     kept, tokens = check_spatial(x, grid=grid, window=window, keep=keep)
-    assert kept.shape == (grid[0] * grid[1] - ((grid[0] * grid[1] - keep) // (window[0] * window[1] - 1))
-                          * (window[0] * window[1] - 1),)
+    assert kept.shape == (
+        grid[0] * grid[1] - ((grid[0] * grid[1] - keep) // (window[0] * window[1] - 1)) * (window[0] * window[1] - 1),
+    )
     check_spatial(x, grid=grid, window=window, threshold=0.0)
 
 
@@ -223,31 +236,34 @@ def test_spatial_low_precision_inputs(gen, dtype):
     assert kept.tolist() == ref_kept
 
 
-@pytest.mark.parametrize("kwargs, name", [
-    (dict(features=[[1.0]]), "features"),
-    (dict(features=torch.ones(81, dtype=torch.float64)), "features"),
-    (dict(features=torch.ones(81, 4, dtype=torch.long)), "features"),
-    (dict(features=torch.ones(0, 4)), "features"),
-    (dict(features=torch.full((81, 4), float("nan"))), "features"),
-    (dict(features=torch.ones(80, 4)), "features"),
-    (dict(grid=(9, 8)), "grid"),
-    (dict(grid=(9,)), "grid"),
-    (dict(grid=(9.0, 9)), "grid"),
-    (dict(grid=(0, 81)), "grid"),
-    (dict(window=(2, 2)), "window"),
-    (dict(window=(1, 1)), "window"),
-    (dict(window=(3, 0)), "window"),
-    (dict(window=3), "window"),
-    (dict(threshold=1.5), "threshold"),
-    (dict(threshold=-2), "threshold"),
-    (dict(threshold="0.6"), "threshold"),
-    (dict(threshold=True), "threshold"),
-    (dict(keep=8), "keep"),
-    (dict(keep=82), "keep"),
-    (dict(keep=0), "keep"),
-    (dict(keep=10.0), "keep"),
-    (dict(keep=True), "keep"),
-])
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(features=[[1.0]]), "features"),
+        (dict(features=torch.ones(81, dtype=torch.float64)), "features"),
+        (dict(features=torch.ones(81, 4, dtype=torch.long)), "features"),
+        (dict(features=torch.ones(0, 4)), "features"),
+        (dict(features=torch.full((81, 4), float("nan"))), "features"),
+        (dict(features=torch.ones(80, 4)), "features"),
+        (dict(grid=(9, 8)), "grid"),
+        (dict(grid=(9,)), "grid"),
+        (dict(grid=(9.0, 9)), "grid"),
+        (dict(grid=(0, 81)), "grid"),
+        (dict(window=(2, 2)), "window"),
+        (dict(window=(1, 1)), "window"),
+        (dict(window=(3, 0)), "window"),
+        (dict(window=3), "window"),
+        (dict(threshold=1.5), "threshold"),
+        (dict(threshold=-2), "threshold"),
+        (dict(threshold="0.6"), "threshold"),
+        (dict(threshold=True), "threshold"),
+        (dict(keep=8), "keep"),
+        (dict(keep=82), "keep"),
+        (dict(keep=0), "keep"),
+        (dict(keep=10.0), "keep"),
+        (dict(keep=True), "keep"),
+    ],
+)
 def test_spatial_bad_input_names_argument(kwargs, name):
     args = dict(features=torch.ones(81, 4))
     args.update(kwargs)
@@ -282,15 +298,18 @@ def test_key_set_ties_and_batch(gen):
     assert mustdrop_key_set(flat).tolist() == list(range(47))  # ceil(0.08 * 576) = 47, as upstream
 
 
-@pytest.mark.parametrize("kwargs, name", [
-    (dict(cls_attention=torch.ones(5)), "cls_attention"),
-    (dict(cls_attention=[[1.0]]), "cls_attention"),
-    (dict(cls_attention=torch.ones(2, 5, dtype=torch.int32)), "cls_attention"),
-    (dict(cls_attention=torch.tensor([[1.0, float("inf")]])), "cls_attention"),
-    (dict(keep_rate=0.0), "keep_rate"),
-    (dict(keep_rate=1.5), "keep_rate"),
-    (dict(keep_rate=None), "keep_rate"),
-])
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(cls_attention=torch.ones(5)), "cls_attention"),
+        (dict(cls_attention=[[1.0]]), "cls_attention"),
+        (dict(cls_attention=torch.ones(2, 5, dtype=torch.int32)), "cls_attention"),
+        (dict(cls_attention=torch.tensor([[1.0, float("inf")]])), "cls_attention"),
+        (dict(keep_rate=0.0), "keep_rate"),
+        (dict(keep_rate=1.5), "keep_rate"),
+        (dict(keep_rate=None), "keep_rate"),
+    ],
+)
 def test_key_set_bad_input_names_argument(kwargs, name):
     args = dict(cls_attention=torch.ones(2, 5))
     args.update(kwargs)
@@ -304,7 +323,7 @@ def test_key_set_bad_input_names_argument(kwargs, name):
 @pytest.mark.parametrize("thr", [(0.001, 0.001), (0.0012, 0.001), (0.011, 0.01), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)])
 def test_prefill_matches_reference(gen, thr):
     v = 449
-    attn = torch.rand(8, 40, 600, generator=gen, dtype=torch.float64).pow(8).softmax(-1)[:, :, 100:100 + v]
+    attn = torch.rand(8, 40, 600, generator=gen, dtype=torch.float64).pow(8).softmax(-1)[:, :, 100 : 100 + v]
     key = mustdrop_key_set(torch.rand(4, v, generator=gen, dtype=torch.float64))
     kept, new_key = mustdrop_prefill_select(attn, key, *thr)
     ref_kept, ref_key = ref_prefill(attn.numpy(), key.tolist(), *thr)
@@ -329,7 +348,7 @@ def test_prefill_drops_everything_but_keys(gen):
 
 
 def test_prefill_stages_compose_and_ties(gen):
-    attn = (torch.randint(0, 4, (2, 6, 50), generator=gen).to(torch.float64) / 100)
+    attn = torch.randint(0, 4, (2, 6, 50), generator=gen).to(torch.float64) / 100
     key = torch.tensor([3, 3, 40])  # duplicates: the set
     kept, new_key = mustdrop_prefill_select(attn, key, 0.02, 0.03)
     ref_kept, ref_key = ref_prefill(attn.numpy(), [3, 40], 0.02, 0.03)
@@ -341,21 +360,24 @@ def test_prefill_stages_compose_and_ties(gen):
     assert set(kept[kept2][key2].tolist()) == {3, 40}
 
 
-@pytest.mark.parametrize("kwargs, name", [
-    (dict(attention=torch.ones(3, 4)), "attention"),
-    (dict(attention=torch.ones(1, 3, 4, 5)), "attention"),
-    (dict(attention=torch.ones(3, 4, 5, dtype=torch.long)), "attention"),
-    (dict(attention=torch.full((3, 4, 5), float("nan"))), "attention"),
-    (dict(key_set=[1, 2]), "key_set"),
-    (dict(key_set=torch.tensor([1.0])), "key_set"),
-    (dict(key_set=torch.tensor([[1]])), "key_set"),
-    (dict(key_set=torch.tensor([5])), "key_set"),
-    (dict(key_set=torch.tensor([-1])), "key_set"),
-    (dict(global_thr=-0.1), "global_thr"),
-    (dict(global_thr="1"), "global_thr"),
-    (dict(individual_thr=-1.0), "individual_thr"),
-    (dict(individual_thr=float("nan")), "individual_thr"),
-])
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(attention=torch.ones(3, 4)), "attention"),
+        (dict(attention=torch.ones(1, 3, 4, 5)), "attention"),
+        (dict(attention=torch.ones(3, 4, 5, dtype=torch.long)), "attention"),
+        (dict(attention=torch.full((3, 4, 5), float("nan"))), "attention"),
+        (dict(key_set=[1, 2]), "key_set"),
+        (dict(key_set=torch.tensor([1.0])), "key_set"),
+        (dict(key_set=torch.tensor([[1]])), "key_set"),
+        (dict(key_set=torch.tensor([5])), "key_set"),
+        (dict(key_set=torch.tensor([-1])), "key_set"),
+        (dict(global_thr=-0.1), "global_thr"),
+        (dict(global_thr="1"), "global_thr"),
+        (dict(individual_thr=-1.0), "individual_thr"),
+        (dict(individual_thr=float("nan")), "individual_thr"),
+    ],
+)
 def test_prefill_bad_input_names_argument(kwargs, name):
     args = dict(attention=torch.rand(3, 4, 5), key_set=torch.tensor([0]))
     args.update(kwargs)

@@ -177,8 +177,12 @@ def clip(gen, shots=(4, 5), n=729, d=128, static=400, noise=0.3):
 
 def check(x, **kw):
     kept, tokens, segments = prunevid_select(x, **kw)
-    rkw = dict(seg_ratio=kw.get("temporal_segment_ratio", 0.25), tau=kw.get("tau", 0.8),
-               ratio=kw.get("cluster_ratio", 0.5), k=kw.get("k", 7))
+    rkw = dict(
+        seg_ratio=kw.get("temporal_segment_ratio", 0.25),
+        tau=kw.get("tau", 0.8),
+        ratio=kw.get("cluster_ratio", 0.5),
+        k=kw.get("k", 7),
+    )
     noise = {}
     if kw.get("temporal_noise") is not None:
         noise["t_noise"] = kw["temporal_noise"].numpy()
@@ -308,27 +312,30 @@ def test_select_low_precision_inputs(gen, dtype):
     assert kept.tolist() == ref_prunevid(x.double().numpy())[0]
 
 
-@pytest.mark.parametrize("kwargs, name", [
-    (dict(features=[[[1.0]]]), "features"),
-    (dict(features=torch.ones(8, 5)), "features"),
-    (dict(features=torch.ones(1, 8, 5, 3)), "features"),
-    (dict(features=torch.ones(8, 5, 3, dtype=torch.long)), "features"),
-    (dict(features=torch.full((8, 5, 3), float("nan"))), "features"),
-    (dict(temporal_segment_ratio=0.0), "temporal_segment_ratio"),
-    (dict(temporal_segment_ratio=0.1), "temporal_segment_ratio"),  # int(8 * 0.1) = 0 clusters
-    (dict(temporal_segment_ratio=1.5), "temporal_segment_ratio"),
-    (dict(tau=2.0), "tau"),
-    (dict(tau="0.8"), "tau"),
-    (dict(cluster_ratio=0.05), "cluster_ratio"),
-    (dict(cluster_ratio=1.01), "cluster_ratio"),
-    (dict(k=0), "k"),
-    (dict(k=9), "k"),  # more than T = 8 frames
-    (dict(k=7.0), "k"),
-    (dict(temporal_noise=torch.zeros(7)), "temporal_noise"),
-    (dict(temporal_noise=[0.0] * 8), "temporal_noise"),
-    (dict(spatial_noise=torch.zeros(8, 4)), "spatial_noise"),
-    (dict(spatial_noise=torch.full((8, 5), float("inf"))), "spatial_noise"),
-])
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(features=[[[1.0]]]), "features"),
+        (dict(features=torch.ones(8, 5)), "features"),
+        (dict(features=torch.ones(1, 8, 5, 3)), "features"),
+        (dict(features=torch.ones(8, 5, 3, dtype=torch.long)), "features"),
+        (dict(features=torch.full((8, 5, 3), float("nan"))), "features"),
+        (dict(temporal_segment_ratio=0.0), "temporal_segment_ratio"),
+        (dict(temporal_segment_ratio=0.1), "temporal_segment_ratio"),  # int(8 * 0.1) = 0 clusters
+        (dict(temporal_segment_ratio=1.5), "temporal_segment_ratio"),
+        (dict(tau=2.0), "tau"),
+        (dict(tau="0.8"), "tau"),
+        (dict(cluster_ratio=0.05), "cluster_ratio"),
+        (dict(cluster_ratio=1.01), "cluster_ratio"),
+        (dict(k=0), "k"),
+        (dict(k=9), "k"),  # more than T = 8 frames
+        (dict(k=7.0), "k"),
+        (dict(temporal_noise=torch.zeros(7)), "temporal_noise"),
+        (dict(temporal_noise=[0.0] * 8), "temporal_noise"),
+        (dict(spatial_noise=torch.zeros(8, 4)), "spatial_noise"),
+        (dict(spatial_noise=torch.full((8, 5), float("inf"))), "spatial_noise"),
+    ],
+)
 def test_select_bad_input_names_argument(kwargs, name):
     args = dict(features=torch.rand(8, 5, 3))
     args.update(kwargs)
@@ -373,20 +380,23 @@ def test_llm_select_ties_lowest_position():
     assert prunevid_llm_select(pooled, torch.tensor(rows), 0.5).tolist() == ref_llm(pooled.numpy(), rows, 0.5)
 
 
-@pytest.mark.parametrize("kwargs, name", [
-    (dict(attention=torch.ones(3, 10)), "attention"),
-    (dict(attention=torch.ones(3, 2, 10, dtype=torch.int64)), "attention"),
-    (dict(attention=torch.full((3, 2, 10), float("nan"))), "attention"),
-    (dict(segments=[[1, 4, 6]]), "segments"),
-    (dict(segments=torch.tensor([[1.0, 4.0, 6.0]])), "segments"),
-    (dict(segments=torch.tensor([1, 4, 6])), "segments"),
-    (dict(segments=torch.tensor([[1, 4, 5]])), "segments"),  # sums to 9, V = 10
-    (dict(segments=torch.tensor([[4, 4, 6]])), "segments"),  # 6 dynamic not divisible by 4 frames
-    (dict(segments=torch.tensor([[0, 4, 6]])), "segments"),
-    (dict(alpha=-0.1), "alpha"),
-    (dict(alpha=1.5), "alpha"),
-    (dict(alpha=None), "alpha"),
-])
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(attention=torch.ones(3, 10)), "attention"),
+        (dict(attention=torch.ones(3, 2, 10, dtype=torch.int64)), "attention"),
+        (dict(attention=torch.full((3, 2, 10), float("nan"))), "attention"),
+        (dict(segments=[[1, 4, 6]]), "segments"),
+        (dict(segments=torch.tensor([[1.0, 4.0, 6.0]])), "segments"),
+        (dict(segments=torch.tensor([1, 4, 6])), "segments"),
+        (dict(segments=torch.tensor([[1, 4, 5]])), "segments"),  # sums to 9, V = 10
+        (dict(segments=torch.tensor([[4, 4, 6]])), "segments"),  # 6 dynamic not divisible by 4 frames
+        (dict(segments=torch.tensor([[0, 4, 6]])), "segments"),
+        (dict(alpha=-0.1), "alpha"),
+        (dict(alpha=1.5), "alpha"),
+        (dict(alpha=None), "alpha"),
+    ],
+)
 def test_llm_select_bad_input_names_argument(kwargs, name):
     args = dict(attention=torch.rand(3, 2, 10), segments=torch.tensor([[2, 4, 6]]))
     args.update(kwargs)
