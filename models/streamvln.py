@@ -42,6 +42,7 @@ from pruners import LLMPruner, Pruner, TokenBatch, build_pruner
 
 from .base import Backend, CallRecord, register_backend
 from .checkpoints import (
+    SIGLIP_DEFAULTS,
     dtype_of,
     fill_unused_norms,
     load_strict,
@@ -51,7 +52,6 @@ from .checkpoints import (
     read_safetensors,
     read_tower_config,
     remap,
-    SIGLIP_DEFAULTS,
     seeded,
     siglip_settings,
     write_safetensors,

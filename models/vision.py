@@ -8,7 +8,6 @@ built with the already-truncated depth, so its encoder output is that feature.
 from __future__ import annotations
 
 import copy
-
 import functools
 
 import numpy as np
