@@ -186,3 +186,27 @@ def test_vispruner_matches_the_reference_through_many_passes_and_neighbour_refre
         torch.rand(800, dtype=torch.float64, generator=gen),
     )
     assert vispruner_select(f, att, 40).tolist() == ref.vispruner(f.numpy(), att.numpy(), 40)  # 95 passes, 780 -> 20
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [p for p in list_pruners() if isinstance(build_pruner(p), LLMPruner)])
+def test_every_llm_pruner_prunes_20000_visual_tokens_at_each_of_its_layers(name):
+    gen = torch.Generator().manual_seed(0)
+    v, text, c, heads = 20_000, 6, 16, 2  # 20,000 visual tokens of 20 frames, then the instruction
+    pruner = build_pruner(name, ratio=0.9)
+    embeds = torch.randn(1, v + text, c, generator=gen)
+    visual = torch.arange(v)
+    pruner.prepare_llm(embeds, visual, num_frames=20)
+    hidden, counts = embeds, []
+    for layer in pruner.llm_layers:
+        attn = torch.rand(1, heads, text, hidden.shape[1], generator=gen).softmax(dim=-1)  # (B, H, T, L)
+        out = pruner.prune_in_llm(layer, attn, hidden, visual)
+        keep = out.keep[0]
+        assert (
+            keep.unique().numel() == keep.numel() and bool((keep.diff() > 0).all()) and int(keep[-1]) < visual.numel()
+        )
+        kept = [hidden[:, visual[keep]]] + ([] if out.extra is None else [out.extra])
+        hidden = torch.cat(kept + [hidden[:, visual[-1] + 1 :]], dim=1)
+        visual = torch.arange(hidden.shape[1] - text)
+        counts.append(visual.numel())
+    assert tuple(counts) == pruner.visual_counts(v, num_frames=20) and counts[-1] < v

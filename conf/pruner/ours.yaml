@@ -2,4 +2,6 @@
 name: ours
 history_budget: pooled   # one joint selection over all T*N history tokens; or per_frame
 alpha: 0.5               # I_final = I * (alpha + (1 - alpha) * R)
-eps: 1.0e-6              # min-max normalisation of the global-token similarity
+eps: 1.0e-6              # min-max normalisation of the importance signal (Eq. 1)
+importance: global_cosine   # or attention | pooler (I of Eq. 1: cosine to the mean-patch global token;
+                            # min-max of the tower attention each token receives; cosine to the pooling head's output)
