@@ -18,7 +18,7 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from pruners import Pruner
 from pruners.registry import Registry
@@ -110,6 +110,11 @@ class Backend(nn.Module, abc.ABC):
     def set_pruner(self, pruner: Pruner) -> None:
         """Use `pruner` from the next call on (weights and caches are untouched)."""
         check_llm_pruner(pruner, self.llm.config.num_hidden_layers)
+        if pruner.needs_pooler:
+            raise ValueError(
+                f"pruner {pruner.name!r} reads the vision tower's pooling head (importance: pooler), but the "
+                f"{type(self).__name__} tower has none (the released model drops SigLIP's head); valid: global_cosine, attention"
+            )
         self.pruner = pruner
         if "attention" in pruner.requires and "frames" in self.__dict__:  # cached features must carry it
             self.frames.require_attention()
@@ -144,6 +149,17 @@ class Backend(nn.Module, abc.ABC):
         self.frames.clear()
         self.pruner.reset()
         self.last_call: CallRecord | None = None
+        self._instruction_embeds: Tensor | None = None
+
+    def instruction_embeds(self) -> Tensor | None:
+        """The LLM's input embeddings of the episode's instruction `(1, L, H)` when the pruner reads the
+        instruction (`"text"` in its `requires`: CDPruner's relevance), else None; computed once an episode."""
+        if "text" not in self.pruner.requires:
+            return None
+        if self._instruction_embeds is None:
+            ids = self.tokenizer(self.instruction, add_special_tokens=False).input_ids or [self.tokenizer.eos_token_id]
+            self._instruction_embeds = self.llm.get_input_embeddings()(torch.tensor([ids], device=self.device))
+        return self._instruction_embeds
 
     def act(self, rgb: np.ndarray | Callable[[], np.ndarray]) -> int:
         """Observe one RGB frame `(H, W, 3)` uint8 (or a zero-argument callable that renders it when the model

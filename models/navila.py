@@ -398,6 +398,7 @@ class NaVILA(Backend):
                 attention=None if att is None else att[-1:],
                 history=feats[None, :-1],
                 history_attention=None if att is None else att[None, :-1],
+                text=self.instruction_embeds(),
                 grid=(round(n**0.5), round(n**0.5)),
             )
             sel = self.pruner.select(batch)

@@ -12,7 +12,8 @@ Faithful to InternRobotics/StreamVLN (`streamvln_eval.py`, `stream_video_vln.py`
 - greedy decoding until `<|im_end|>`, actions parsed with `STOP|↑|←|→` (none -> STOP).
 When a pruner keeps fewer than all tokens, the kept tokens (original order) replace the pooled grid;
 it selects on the tower features (`prune_at: pre_projector`) or on the projected tokens
-(`post_projector`, where DivPrune's upstream code prunes). The kept tokens are renumbered contiguously
+(`post_projector`, where DivPrune's upstream code prunes; always for a pruner whose inputs are LLM-space,
+`Pruner.projected`: CDPruner, FastVID). The kept tokens are renumbered contiguously
 (as upstream) or, with `keep_positions`, keep the RoPE positions they have in the unpruned prompt
 (counted on the tower's unpooled grid), so the text after them does not move.
 Upstream crashes when a window's first call does not fall on a multiple of 32 (its `<memory>` then
@@ -501,7 +502,8 @@ class StreamVLN(Backend):
             mem = None if hist is None else self.mm_projector(hist.features.flatten(0, 1))
             return img, mem, {}
         if self.pruning(n):
-            post = self.prune_at == "post_projector"  # select on the projected tokens (DivPrune's upstream place)
+            # select on the projected tokens: DivPrune's upstream place, and where a method's inputs are LLM-space
+            post = self.prune_at == "post_projector" or self.pruner.projected
             cur_f = self.mm_projector(cur.features) if post else cur.features
             hist_f = None if hist is None else (self.mm_projector(hist.features) if post else hist.features)
             batch = TokenBatch(
@@ -509,6 +511,7 @@ class StreamVLN(Backend):
                 attention=cur.attention,
                 history=None if hist_f is None else hist_f.unsqueeze(0),
                 history_attention=None if hist is None or hist.attention is None else hist.attention.unsqueeze(0),
+                text=self.instruction_embeds(),
                 grid=(self.grid, self.grid),
             )
             sel = self.pruner.select(batch)
@@ -575,9 +578,9 @@ class StreamVLN(Backend):
         if not self.keep_positions or "kept_current" not in info:
             return None
         n = self.grid**2
-        kept = {"image": (info["kept_current"], n)}
+        kept = {"image": (torch.tensor(info["kept_current"], dtype=torch.long), n)}
         if info.get("kept_history") is not None:
-            kept["memory"] = (info["kept_history"], n * len(history))
+            kept["memory"] = (torch.tensor(info["kept_history"], dtype=torch.long), n * len(history))
         return kept
 
     @torch.no_grad()

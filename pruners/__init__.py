@@ -3,13 +3,32 @@
 `build_pruner(name, **kwargs)` makes a pruner; `pruner.select(TokenBatch)` returns a `Selection`.
 """
 
-from . import divprune, fastv, none, ours, pdrop, random, sparsevlm, tome, visionzip, vispruner  # noqa: F401  (registers)
-from .base import FramePruner, LLMPruner, Pruner, merge_into_kept
+from . import (  # noqa: F401  (registers)
+    cdpruner,
+    divprune,
+    dycoke,
+    fastervlm,
+    fastv,
+    fastvid,
+    holitom,
+    mustdrop,
+    none,
+    ours,
+    pdrop,
+    prunevid,
+    random,
+    sparsevlm,
+    tome,
+    visionzip,
+    vispruner,
+)
+from .base import ClipPruner, FramePruner, LLMPruner, Pruner, merge_into_kept
 from .budget import keep_count
 from .registry import build_pruner, list_pruners, register_pruner
 from .types import LLMPrune, Selection, TokenBatch
 
 __all__ = [
+    "ClipPruner",
     "FramePruner",
     "LLMPrune",
     "LLMPruner",

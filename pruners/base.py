@@ -6,6 +6,10 @@ set of tokens). The base class applies them to the current frame and to the hist
 jointly over all `T * N` history tokens (`history_budget="pooled"`, `k * T` kept) or frame by frame
 (`"per_frame"`, `k` per frame), and returns ascending indices.
 
+A clip pruner (`ClipPruner`: the temporal methods DyCoke, FastVID, PruneVid, HoliTom, and MustDrop's
+merging) works on the clip of history frames followed by the current frame at once and may merge tokens
+across frames or keep a few more than the budget; its kept tokens are split back into current and history.
+
 An in-LLM pruner (SparseVLM, FastV) keeps every token before the LLM (`select` is the identity)
 and lists in `llm_layers` the decoder layers whose attention the backend must hand to it.
 """
@@ -30,6 +34,8 @@ class Pruner:
     name: ClassVar[str] = ""
     requires: ClassVar[tuple[str, ...]] = ()
     llm_layers: ClassVar[tuple[int, ...]] = ()
+    projected: ClassVar[bool] = False  # selects on the projector's outputs (its upstream inputs are LLM-space)
+    needs_pooler: bool = False  # its global token must be the tower's pooling-head output (`ours` importance=pooler)
 
     def __init__(self, ratio: float = 0.9, keep: int | None = None, history_budget: str = "pooled", seed: int = 0):
         self.ratio = check_fraction("ratio", ratio, high_open=True)
@@ -132,6 +138,61 @@ class FramePruner(Pruner):
         sel.history = (per + offsets).reshape(b, t * k)
         sel.history_tokens = None if tokens is None else tokens.reshape(b, t * k, d)
         return sel
+
+
+class ClipPruner(Pruner):
+    """A pruner over the whole clip: the history frames (oldest first) followed by the current frame.
+
+    A method defines `clip`; `_select` hands it each sample's `F = T + 1` frames and splits the kept
+    flat indices `frame * N + token` into the current frame's (`frame = T`) and the history's. The
+    per-frame budget is `keep_for(N)`; each method states how its own budget parameter follows from it.
+    The current frame may keep no token of its own when a method merged all of them into tokens it
+    reports at an earlier frame (PruneVid's and HoliTom's static tokens); its `current` is then `(B, 0)`.
+    """
+
+    def clip(
+        self, frames: Tensor, attention: Tensor | None, global_token: Tensor, k: int, grid: tuple[int, int] | None
+    ) -> tuple[Tensor, Tensor | None]:
+        """frames `(F, N, D)`, attention `(F, N)` or None, global_token `(F, D)`, k kept per frame ->
+        kept `(K,)` ascending flat indices and their tokens `(K, D)` (None: the kept features as they are)."""
+        raise NotImplementedError
+
+    def _select(self, batch: TokenBatch) -> Selection:
+        b, n, d = batch.features.shape
+        t = batch.num_history
+        k = self.keep_for(n)
+        if k == n:
+            return Selection.full(batch)
+        frames = batch.features[:, None] if t == 0 else torch.cat([batch.history, batch.features[:, None]], dim=1)
+        glob = batch.global_token[:, None]
+        if t:
+            glob = torch.cat([batch.history_global, glob], dim=1)  # (B, F, D)
+        att = None if batch.attention is None else batch.attention[:, None]
+        if att is not None and t:
+            att = torch.cat([batch.history_attention, att], dim=1)  # (B, F, N)
+        cur, hist, cur_tok, hist_tok = [], [], [], []
+        for i in range(b):
+            kept, tokens = self.clip(frames[i], None if att is None else att[i], glob[i], k, batch.grid)
+            now = kept >= t * n
+            cur.append(kept[now] - t * n)
+            hist.append(kept[~now])
+            if tokens is not None:
+                cur_tok.append(tokens[now])
+                hist_tok.append(tokens[~now])
+        if len({c.numel() for c in cur}) > 1 or len({h.numel() for h in hist}) > 1:
+            raise ValueError(f"pruner {self.name!r} kept different token counts across the batch; use B = 1")
+        return Selection(
+            torch.stack(cur),
+            torch.stack(hist) if t else None,
+            torch.stack(cur_tok) if tokens is not None else None,
+            torch.stack(hist_tok) if tokens is not None and t else None,
+        )
+
+
+def sort_kept(kept: Tensor, tokens: Tensor | None) -> tuple[Tensor, Tensor | None]:
+    """Kept flat indices `(K,)` in a method's own output order -> ascending, tokens `(K, D)` alike."""
+    kept, order = kept.sort()
+    return kept, None if tokens is None else tokens[order]
 
 
 class LLMPruner(Pruner):

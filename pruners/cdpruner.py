@@ -15,6 +15,8 @@ from ._common import (
     normalize,
 )
 from ._greedy import _rows
+from .base import FramePruner
+from .registry import register_pruner
 
 _OFFSET = 1e-6  # upstream's offset in the relevance min-max normalisation
 _TIE_ULPS = 64  # gains this many ulps of the largest diag(L) apart count as tied (as `_common.snap_`)
@@ -225,3 +227,45 @@ class _FactorState:
         self.q[:, self.t] = q
         self.d2 -= torch.bmm(self.factors, q.unsqueeze(-1)).squeeze(-1).square()
         self.t += 1
+
+
+RELEVANCE = ("instruction", "none")
+
+
+@register_pruner("cdpruner")
+class CDPrunerPruner(FramePruner):
+    """CDPruner on each frame (or the pooled history): the conditional DPP's `k` greedy MAP picks.
+
+    Upstream's similarity space is the projector output, so the backends select on projected tokens
+    (`projected`). Its relevance term compares CLIP image and text embeddings, which our towers
+    lack; `relevance: instruction` (default) takes the closest faithful proxy, the projected visual
+    tokens against the LLM's input embeddings of the instruction (`TokenBatch.text`), with
+    upstream's sign and min-max per frame; `relevance: none` is the unconditional DPP (r = 1)."""
+
+    projected = True
+
+    def __init__(self, relevance: str = "instruction", **kwargs):
+        super().__init__(**kwargs)
+        if relevance not in RELEVANCE:
+            raise ValueError(f"relevance must be one of {RELEVANCE}, got {relevance!r}")
+        self.relevance = relevance
+        self.requires = ("text",) if relevance == "instruction" else ()
+        self._text: Tensor | None = None
+
+    def _select(self, batch):
+        if self.relevance == "instruction" and batch.text.shape[-1] != batch.features.shape[-1]:
+            raise ValueError(
+                f"cdpruner relevance 'instruction' compares visual tokens (dim {batch.features.shape[-1]}) with "
+                f"the instruction embeddings (dim {batch.text.shape[-1]}): they must share the LLM space"
+            )
+        self._text = batch.text
+        return super()._select(batch)
+
+    def signal(self, features: Tensor, global_token: Tensor, attention: Tensor | None) -> Tensor | None:
+        if self.relevance == "none":
+            return torch.ones(features.shape[:-1], dtype=compute_dtype(features), device=features.device)
+        text = self._text.reshape(self._text.shape[0], *[1] * (features.dim() - 3), *self._text.shape[1:])
+        return cdpruner_relevance(features, text.expand(*features.shape[:-2], *self._text.shape[1:]))
+
+    def choose(self, features: Tensor, signal: Tensor | None, k: int) -> Tensor:
+        return cdpruner_dpp_select(features, signal, k)

@@ -6,6 +6,8 @@ import torch
 from torch import Tensor
 
 from ._common import check_fraction, check_tensor, compute_dtype, normalize, snap_, topk_lowest_index
+from .base import ClipPruner
+from .registry import register_pruner
 
 MIN_FRAMES = 5  # upstream's second pass stacks an empty list below this
 
@@ -100,3 +102,23 @@ def dycoke_kv_select(
     v = attention.shape[0]
     keep = int(v * (1 - ratio))
     return topk_lowest_index(attention.to(compute_dtype(attention)), keep).sort().values
+
+
+@register_pruner("dycoke")
+class DyCokePruner(ClipPruner):
+    """DyCoke's temporal token merging (stage 1) on the clip of history frames and the current frame.
+
+    `dycoke_ttm` with its per-pruned-frame `keep` = the per-frame budget; the frames it does not prune
+    keep all N tokens, so DyCoke keeps more than the budget (the tables' kept counts say so).
+    Differences from upstream, for an agent: a clip of fewer than 5 frames (upstream crashes) keeps
+    every token; in an odd clip upstream drops the last frame, which is the current view here, so it
+    keeps that frame whole. Stage 2 (decode-time KV selection, `dycoke_kv_select`) is not wired."""
+
+    def clip(self, frames, attention, global_token, k, grid):
+        f, n, _ = frames.shape
+        if f < MIN_FRAMES:
+            return torch.arange(f * n, device=frames.device), None
+        kept = dycoke_ttm(frames, keep=k)
+        if f % 2:
+            kept = torch.cat([kept, torch.arange((f - 1) * n, f * n, device=frames.device)])
+        return kept.sort().values, None

@@ -5,6 +5,8 @@ from __future__ import annotations
 from torch import Tensor
 
 from ._common import check_k, check_tensor, compute_dtype, topk_lowest_index
+from .base import FramePruner
+from .registry import register_pruner
 
 
 def fastervlm_select(cls_attention: Tensor, k: int) -> Tensor:
@@ -26,3 +28,20 @@ def fastervlm_select(cls_attention: Tensor, k: int) -> Tensor:
     heads = cls_attention.to(compute_dtype(cls_attention)).unbind(dim=-2)
     score = sum(heads) / len(heads)  # (..., N) summed head by head: equal columns get equal scores
     return topk_lowest_index(score, k).sort(dim=-1).values
+
+
+@register_pruner("fastervlm")
+class FasterVLMPruner(FramePruner):
+    """FasterVLM on each frame: the `k` tokens of highest [CLS] attention, before the projector.
+
+    SigLIP has no [CLS]: the [CLS] row is proxied by the attention each token receives in the tower's
+    last layer (`TokenBatch.attention`, VisPruner's SigLIP signal), one head. History frames are
+    pruned alike, per frame (`history_budget: per_frame`, FasterVLM's own rule) or pooled."""
+
+    requires = ("attention",)
+
+    def signal(self, features: Tensor, global_token: Tensor, attention: Tensor | None) -> Tensor | None:
+        return attention
+
+    def choose(self, features: Tensor, signal: Tensor | None, k: int) -> Tensor:
+        return fastervlm_select(signal.unsqueeze(-2), k)  # (B, 1, M): one head

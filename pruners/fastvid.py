@@ -18,6 +18,8 @@ from ._common import (
     topk_lowest_index,
     unit_cosine,
 )
+from .base import ClipPruner
+from .registry import register_pruner
 
 DENSITY_NEIGHBOURS = 4  # the density averages the squared distances to the 4 nearest tokens, self included
 
@@ -216,3 +218,35 @@ def fastvid_select(
     kept_all = torch.cat(kept)
     order = kept_all.argsort()
     return kept_all[order], torch.cat(tokens)[order]
+
+
+@register_pruner("fastvid")
+class FastVIDPruner(ClipPruner):
+    """FastVID on the clip of history frames and the current frame, on projected tokens (upstream: the
+    LLM input embeddings). Proxies for the SigLIP MAP head our towers lack: the attention each token
+    receives in the tower's last layer (`TokenBatch.attention`) for the head's attention map, the
+    frame's global token (mean patch) for its pooled output. `retention_ratio = (k + 0.5) / N`, so
+    `R = k` per frame; `dyseg_c` is capped at the clip's frame count (upstream raises)."""
+
+    requires = ("attention",)
+    projected = True
+
+    def __init__(
+        self,
+        dyseg_c: int = 8,
+        dyseg_tau: float = 0.9,
+        stprune_d: float = 0.4,
+        dtm_p: int = 4,
+        dtm_beta: float = 0.6,
+        **kwargs,
+    ):
+        super().__init__(**kwargs)
+        self.dyseg_c = _check_int("dyseg_c", dyseg_c, 1)
+        self.options = dict(dyseg_tau=dyseg_tau, stprune_d=stprune_d, dtm_p=dtm_p, dtm_beta=dtm_beta)
+        fastvid_select(
+            torch.zeros(1, 2, 1), torch.zeros(1, 2), torch.zeros(1, 1), 0.5, 1, **self.options
+        )  # checks them
+
+    def clip(self, frames, attention, global_token, k, grid):
+        f, n, _ = frames.shape
+        return fastvid_select(frames, attention, global_token, (k + 0.5) / n, min(self.dyseg_c, f), **self.options)

@@ -11,13 +11,15 @@ from ._common import (
     check_features_and_scores,
     check_tensor,
     compute_dtype,
-    cosine,
     gather_tokens,
     normalize,
     snap_,
     topk_lowest_index,
+    unit_cosine,
 )
+from .base import ClipPruner, sort_kept
 from .prunevid import _check_noise, _check_real, _dpc_centers
+from .registry import register_pruner
 
 
 def _check_int(name: str, value: object, low: int) -> int:
@@ -89,7 +91,7 @@ def holitom_select(
        the saved tokens (a window [s, e] saves `(e - s)` per position with all `s_ti > tau`,
        t in [s, e)), R = total saved; `r = min(retain_ratio / ((T N - R) / (T N)), 1)`.
     2. A window of W >= 2 frames: static positions = all `s_ti > tau` in it (ascending), a static
-       token = their mean over the W frames; `round(S * r)` DPC-KNN clusters (k = min(k, count)),
+       token = their mean over the W frames; `round(S * r)` DPC-KNN clusters (k = min(k, clusters)),
        centers ascending. A window of 1 frame has no static token.
     3. Each frame's M dynamic tokens: `n = ceil(M r)`, the `round(n (1 - d))` highest-attention
        ones (kept in position order), then `n - round(n (1 - d))` DPC-KNN clusters of the rest.
@@ -164,15 +166,18 @@ def holitom_llm_merge(hidden: Tensor, attention: Tensor, r: float = 0.5) -> tupl
     to that layer, attention `(V,)` = layer `HOLITOM_k - 1`'s head-mean attention of the last
     prompt token to them. Keep `K = round(V (1 - r))` tokens, the top-K attention (descending,
     ties lowest); each other token, in ascending position, joins the kept token of highest
-    `cos` (ties: the earlier in that top-K order) by `h_t <- (h_t + h_i) / 2`, so a kept token
+    `cos` (ties, and kept tokens of one direction, i.e. cosine 1 between them: the earlier in that
+    top-K order) by `h_t <- (h_t + h_i) / 2`, so a kept token
     with members `i_1 < ... < i_m` ends as `h_t / 2^m + sum_j h_ij / 2^(m - j + 1)`. Returns
     (kept `(K,)` ascending positions, their merged tokens `(K, D)`). Upstream then runs layers
     >= HOLITOM_k on the kept sequence. Budget: `r` is the merged fraction; a keep count maps to
     `r = 1 - keep / V` (HOLITOM_r 0.5 keeps half).
 
     Differences from upstream `Qwen2Model_holitom.forward`: a zero vector has cosine 0 (upstream
-    divides by a zero norm and matches on NaN); ties by position (upstream `topk`); the halvings are
-    summed in closed form; `K = 0` raises (upstream's max over zero kept tokens crashes).
+    divides by a zero norm and matches on NaN); ties by position (upstream `topk`); kept tokens of one
+    direction share the cosine of the earliest of them, so such a tie goes to it whatever the matrix
+    product rounds (upstream's `bmm` may round the equal cosines apart); the halvings are summed in
+    closed form; `K = 0` raises (upstream's max over zero kept tokens crashes).
     """
     check_tensor("hidden", hidden, 2, "(V, D)")
     check_tensor("attention", attention, 1, "(V,)")
@@ -189,7 +194,12 @@ def holitom_llm_merge(hidden: Tensor, attention: Tensor, r: float = 0.5) -> tupl
     h = hidden.to(dt)
     top = topk_lowest_index(attention.to(dt), keep)  # (K,) descending attention
     rest = torch.ones(v, dtype=torch.bool, device=h.device).scatter_(0, top, False).nonzero().squeeze(-1)
-    target = cosine(h[rest], h[top]).argmax(dim=-1)  # (V - K,) slot in `top` order, first maximum
+    unit = normalize(h[top])
+    same = unit_cosine(unit, unit) == 1.0  # (K, K) kept tokens of one direction
+    same |= torch.eye(keep, dtype=torch.bool, device=h.device)
+    first = same.to(torch.uint8).argmax(dim=-1)  # (K,) the earliest slot of each one's direction
+    sim = unit_cosine(normalize(h[rest]), unit)[:, first]  # (V - K, K): one direction, one (the earliest) column
+    target = sim.argmax(dim=-1)  # (V - K,) slot in `top` order, first maximum
     count = torch.zeros(keep, dtype=torch.long, device=h.device).scatter_add_(0, target, torch.ones_like(target))
     order = torch.sort(target, stable=True).indices  # members grouped by slot, ascending position
     start = torch.cumsum(count, 0) - count
@@ -200,3 +210,21 @@ def holitom_llm_merge(hidden: Tensor, attention: Tensor, r: float = 0.5) -> tupl
     merged.index_add_(0, target, h[rest] * weight[:, None])
     kept, perm = top.sort()
     return kept, merged[perm].to(hidden.dtype)
+
+
+@register_pruner("holitom")
+class HoliTomPruner(ClipPruner):
+    """HoliTom's pre-LLM stage on the clip of history frames and the current frame: `retain_ratio = k / N`
+    (an all-dynamic clip keeps about k per frame; static windows lower the rest's share, as upstream).
+    The attention each token receives in the tower's last layer (`TokenBatch.attention`) stands in for
+    upstream's; density noise is zero. The in-LLM merge (`holitom_llm_merge`) is not wired."""
+
+    requires = ("attention",)
+
+    def __init__(self, tau: float = 0.65, beta: float = 0.6, d: float = 0.0, k: int = 7, **kwargs):
+        super().__init__(**kwargs)
+        self.options = dict(tau=tau, beta=beta, d=d, k=k)
+        holitom_select(torch.zeros(1, 1, 1), torch.zeros(1, 1), **self.options)  # checks them, naming a bad one
+
+    def clip(self, frames, attention, global_token, k, grid):
+        return sort_kept(*holitom_select(frames, attention, k / frames.shape[1], **self.options))

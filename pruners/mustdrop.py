@@ -8,6 +8,8 @@ import torch
 from torch import Tensor
 
 from ._common import check_tensor, compute_dtype, gather_tokens, normalize, topk_lowest_index, unit_cosine
+from .base import ClipPruner, sort_kept
+from .registry import register_pruner
 
 
 def _check_pair(name: str, value: object) -> tuple[int, int]:
@@ -188,3 +190,31 @@ def mustdrop_prefill_select(
     kept_mask = ~dropped | key
     kept = kept_mask.nonzero().squeeze(-1)
     return kept, key[kept].nonzero().squeeze(-1)
+
+
+@register_pruner("mustdrop")
+class MustDropPruner(ClipPruner):
+    """MustDrop's vision-encoding stage (spatial window merging) on each frame, before the projector,
+    as LightCompress places it: `keep` = the per-frame budget, raised to the fewest tokens the windows
+    allow (`N / m`: 81 of 729 with 3 x 3), so `N - r (m - 1) >= k` tokens are kept. `window: auto`
+    takes upstream's 3 x 3 where the grid divides by 3 (SigLIP-384's 27 x 27) and 2 x 2 otherwise (the
+    zoo agent's 8 x 8). The prefill and decode stages (`mustdrop_key_set`, `mustdrop_prefill_select`)
+    are not wired."""
+
+    def __init__(self, window: str | tuple[int, int] | list[int] = "auto", threshold: float = 0.6, **kwargs):
+        super().__init__(**kwargs)
+        if window != "auto":
+            window = _check_pair("window", tuple(window) if isinstance(window, list) else window)
+        self.window = window
+        self.threshold = _check_real("threshold", threshold, -1.0, 1.0)
+
+    def clip(self, frames, attention, global_token, k, grid):
+        f, n, _ = frames.shape
+        window = self.window
+        if window == "auto":
+            side = 3 if all(g % 3 == 0 for g in grid or (math.isqrt(n),) * 2) else 2
+            window = (side, side)
+        least = n // (window[0] * window[1])
+        kept, tokens = mustdrop_spatial_merge(frames, window, self.threshold, max(k, least), grid)  # (F, K)
+        offsets = torch.arange(f, device=kept.device)[:, None] * n
+        return sort_kept((kept + offsets).flatten(), tokens.flatten(0, 1))

@@ -24,7 +24,6 @@ from ._greedy import greedy_mmr
 from .base import FramePruner
 from .registry import register_pruner
 
-
 IMPORTANCES = ("global_cosine", "attention", "pooler")
 
 
@@ -125,8 +124,8 @@ class OursPruner(FramePruner):
       (`TokenBatch.attention` / `history_attention`, VisPruner's signal); `requires` includes
       `"attention"`, so a batch without it raises.
     - `"pooler"`: Eq. 1 with g the vision tower's pooling-head output, which the backend passes as
-      `TokenBatch.global_token` / `history_global`; `needs_pooler` is True so that backends know
-      to compute it (and to refuse a tower without a head).
+      `TokenBatch.global_token` / `history_global`; `needs_pooler` is True, which a backend whose
+      tower has no head refuses (StreamVLN and NaVILA both drop SigLIP's head).
 
     `minmax_i a_i = (a_i - min_j a_j) / (max_j a_j - min_j a_j + eps)` over one frame's tokens.
 
@@ -137,7 +136,6 @@ class OursPruner(FramePruner):
 
     uniform_importance = False
     diversity = True
-    needs_pooler = False
 
     def __init__(self, alpha: float = 0.5, eps: float = 1e-6, importance: str = "global_cosine", **kwargs):
         super().__init__(**kwargs)

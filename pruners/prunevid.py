@@ -8,6 +8,8 @@ import torch
 from torch import Tensor
 
 from ._common import check_tensor, compute_dtype, normalize, snap_, topk_lowest_index
+from .base import ClipPruner, sort_kept
+from .registry import register_pruner
 
 MIN_CLUSTER_TOKENS = 15  # upstream clusters a token set only when it holds more than 14 tokens
 
@@ -259,3 +261,28 @@ def prunevid_llm_select(attention: Tensor, segments: Tensor, alpha: float = 0.4)
         kept.append((top + offset).flatten())
         start += s + dyn
     return torch.cat(kept).sort().values
+
+
+@register_pruner("prunevid")
+class PruneVidPruner(ClipPruner):
+    """PruneVid's pre-LLM stage on the clip of history frames and the current frame.
+
+    `cluster_ratio = max(k / N, 1 / 15)` (an all-dynamic frame keeps `int(N * cluster_ratio)` = the
+    per-frame budget; below 1/15 upstream's 15-token sets get no cluster), static merging removes
+    more. For short clips (one frame; the early steps of an episode) the temporal cluster count is
+    at least 1 and the DPC-KNN `k` at most the frame count (upstream raises). Density noise is zero.
+    The in-LLM stage (`prunevid_llm_select`) is not wired."""
+
+    def __init__(self, temporal_segment_ratio: float = 0.25, tau: float = 0.8, k: int = 7, **kwargs):
+        super().__init__(**kwargs)
+        self.temporal_segment_ratio = _check_real("temporal_segment_ratio", temporal_segment_ratio, 0.0, 1.0, True)
+        self.tau = _check_real("tau", tau, -1.0, 1.0)
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 15:
+            raise ValueError(f"k must be an int in [1, 15], got {k!r}")
+        self.k = k
+
+    def clip(self, frames, attention, global_token, k, grid):
+        f, n, _ = frames.shape
+        ratio = self.temporal_segment_ratio if int(f * self.temporal_segment_ratio) >= 1 else 1.0
+        kept, tokens, _ = prunevid_select(frames, ratio, self.tau, max(k / n, 1 / 15), min(self.k, f))
+        return sort_kept(kept, tokens)

@@ -169,9 +169,11 @@ def test_bad_input(gen, call, match):
 def test_every_frame_pruner_selects_among_20000_tokens(name):
     gen = torch.Generator().manual_seed(0)
     features = torch.randn(1, 20_000, 8, generator=gen)  # a long episode's pooled history, or a larger tower
-    batch = TokenBatch(features, attention=torch.rand(1, 20_000, generator=gen), grid=(100, 200))
+    text = torch.randn(1, 5, 8, generator=gen)
+    batch = TokenBatch(features, attention=torch.rand(1, 20_000, generator=gen), text=text, grid=(100, 200))
     sel = build_pruner(name, ratio=0.9).select(batch)
-    k = 20_000 if name == "none" else 2_000
+    # one frame: DyCoke keeps it whole; MustDrop's 2 x 2 windows (the grid does not divide by 3) keep N / 4 at least
+    k = {"none": 20_000, "dycoke": 20_000, "mustdrop": 5_000}.get(name, 2_000)
     assert sel.current.shape == (1, k) and sel.current.unique().numel() == k
 
 

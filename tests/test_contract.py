@@ -8,6 +8,7 @@ from omegaconf import OmegaConf
 
 from eval.loop import pruner_settings
 from pruners import (
+    ClipPruner,
     LLMPruner,
     Selection,
     TokenBatch,
@@ -19,7 +20,10 @@ from pruners import (
 )
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "pruner"
-FRAME_PRUNERS = [n for n in list_pruners() if n != "none" and not issubclass(type(build_pruner(n)), LLMPruner)]
+FRAME_PRUNERS = [
+    n for n in list_pruners() if n != "none" and not issubclass(type(build_pruner(n)), (LLMPruner, ClipPruner))
+]
+CLIP_PRUNERS = [n for n in list_pruners() if issubclass(type(build_pruner(n)), ClipPruner)]
 LLM_PRUNERS = [n for n in list_pruners() if issubclass(type(build_pruner(n)), LLMPruner)]
 
 
@@ -31,6 +35,7 @@ def make_batch(gen, b=2, t=3, n=49, d=16, dtype=torch.float64):
         attention=torch.rand(b, n, generator=gen, dtype=dtype),
         history=h,
         history_attention=torch.rand(b, t, n, generator=gen, dtype=dtype),
+        text=torch.randn(b, 4, d, generator=gen, dtype=dtype),
         grid=(7, 7),
     )
 
@@ -47,7 +52,7 @@ def test_registry_matches_config_files():
 
 
 def test_unknown_and_duplicate_names():
-    with pytest.raises(KeyError, match="valid names: divprune"):
+    with pytest.raises(KeyError, match="valid names: cdpruner, divprune"):
         build_pruner("nope")
     with pytest.raises(ValueError, match="already registered"):
         register_pruner("ours")(type("X", (), {}))
@@ -58,7 +63,7 @@ def test_current_frame_selection_with_and_without_history(gen, name):
     """The first call of an episode has no memory frames: the current frame's selection (and its
     merged tokens, for merging pruners) is the one the same frame gets with history."""
     batch = make_batch(gen)
-    alone = TokenBatch(batch.features, attention=batch.attention, grid=(7, 7))
+    alone = TokenBatch(batch.features, attention=batch.attention, text=batch.text, grid=(7, 7))
     p = from_conf(name, ratio=0.8)
     with_history, first = p.select(batch), p.select(alone)
     assert first.history is None and first.history_tokens is None
@@ -115,6 +120,7 @@ def test_seeded_determinism_and_batch_invariance(gen, name):
                 attention=batch.attention[i : i + 1],
                 history=batch.history[i : i + 1],
                 history_attention=batch.history_attention[i : i + 1],
+                text=batch.text[i : i + 1],
             )
         )
         for i in range(2)
@@ -133,6 +139,7 @@ def test_float32_and_float64_agree(gen, name):
         attention=batch64.attention.float(),
         history=batch64.history.float(),
         history_attention=batch64.history_attention.float(),
+        text=batch64.text.float(),
     )
     a = from_conf(name, ratio=0.8).select(batch64)
     b = from_conf(name, ratio=0.8).select(batch32)
@@ -194,3 +201,71 @@ def test_bad_settings(kwargs, match):
 def test_keep_larger_than_frame_is_rejected(gen):
     with pytest.raises(ValueError, match=r"keep must be in \[1, 49\]"):
         build_pruner("ours", keep=50).select(make_batch(gen))
+
+
+def clip_batch(gen, b=1, t=3, n=36, d=16, dtype=torch.float64):
+    """A 6 x 6 grid (MustDrop's 3 x 3 windows divide it) of random tokens."""
+    return TokenBatch(
+        torch.randn(b, n, d, generator=gen, dtype=dtype),
+        attention=torch.rand(b, n, generator=gen, dtype=dtype),
+        history=torch.randn(b, t, n, d, generator=gen, dtype=dtype) if t else None,
+        history_attention=torch.rand(b, t, n, generator=gen, dtype=dtype) if t else None,
+        grid=(6, 6),
+    )
+
+
+@pytest.mark.parametrize("name", CLIP_PRUNERS)
+@pytest.mark.parametrize("t", [0, 1, 4, 8])
+def test_clip_pruners_keep_unique_ascending_indices_of_each_part(gen, name, t):
+    batch = clip_batch(gen, t=t)
+    sel = from_conf(name, ratio=0.8).select(batch)
+    assert sel.current.shape[0] == 1 and (sel.history is None) == (t == 0)
+    for row, size in [(sel.current[0], 36)] + ([] if t == 0 else [(sel.history[0], 36 * t)]):
+        assert row.unique().numel() == row.numel() and bool((row.diff() > 0).all())
+        assert 0 <= int(row.min()) and int(row.max()) < size
+    cur, hist = sel.gather(batch)
+    assert cur.shape == (1, sel.current.shape[1], 16) and torch.isfinite(cur).all()
+    assert t == 0 or (hist.shape == (1, sel.history.shape[1], 16) and torch.isfinite(hist).all())
+    kept = sel.current.shape[1] + (0 if t == 0 else sel.history.shape[1])
+    assert keep_count(36, 0.8) <= kept < 36 * (t + 1) or name == "dycoke"
+
+
+@pytest.mark.parametrize("name", CLIP_PRUNERS)
+def test_clip_pruners_are_deterministic_and_agree_across_dtypes(gen, name):
+    batch64 = clip_batch(gen, t=8)
+    batch32 = TokenBatch(
+        batch64.features.float(),
+        attention=batch64.attention.float(),
+        history=batch64.history.float(),
+        history_attention=batch64.history_attention.float(),
+        grid=(6, 6),
+    )
+    a, b = from_conf(name, ratio=0.7).select(batch64), from_conf(name, ratio=0.7).select(batch64)
+    assert torch.equal(a.current, b.current) and torch.equal(a.history, b.history)
+    c = from_conf(name, ratio=0.7).select(batch32)
+    assert torch.equal(a.current, c.current) and torch.equal(a.history, c.history)
+
+
+@pytest.mark.parametrize("name", CLIP_PRUNERS)
+def test_clip_pruners_batch_like_single_samples_or_refuse(gen, name):
+    pair = clip_batch(gen, b=2, t=8)
+    p = from_conf(name, ratio=0.7)
+    singles = [
+        p.select(
+            TokenBatch(
+                pair.features[i : i + 1],
+                attention=pair.attention[i : i + 1],
+                history=pair.history[i : i + 1],
+                history_attention=pair.history_attention[i : i + 1],
+                grid=(6, 6),
+            )
+        )
+        for i in range(2)
+    ]
+    if len({s.current.shape[1] for s in singles}) > 1 or len({s.history.shape[1] for s in singles}) > 1:
+        with pytest.raises(ValueError, match="use B = 1"):
+            p.select(pair)
+        return
+    both = p.select(pair)
+    assert torch.equal(torch.cat([s.current for s in singles]), both.current)
+    assert torch.equal(torch.cat([s.history for s in singles]), both.history)
