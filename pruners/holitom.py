@@ -214,8 +214,9 @@ def holitom_llm_merge(hidden: Tensor, attention: Tensor, r: float = 0.5) -> tupl
 
 @register_pruner("holitom")
 class HoliTomPruner(ClipPruner):
-    """HoliTom's pre-LLM stage on the clip of history frames and the current frame: `retain_ratio = k / N`
-    (an all-dynamic clip keeps about k per frame; static windows lower the rest's share, as upstream).
+    """HoliTom's pre-LLM stage on the clip of history frames and the current frame: `retain_ratio =
+    (k - 0.5) / N`, so an all-dynamic frame keeps exactly `ceil(N r) = k` (`k / N` rounds up to k + 1 for
+    some k); static windows raise the others' share, as upstream.
     The attention each token receives in the tower's last layer (`TokenBatch.attention`) stands in for
     upstream's; density noise is zero. The in-LLM merge (`holitom_llm_merge`) is not wired."""
 
@@ -227,4 +228,4 @@ class HoliTomPruner(ClipPruner):
         holitom_select(torch.zeros(1, 1, 1), torch.zeros(1, 1), **self.options)  # checks them, naming a bad one
 
     def clip(self, frames, attention, global_token, k, grid):
-        return sort_kept(*holitom_select(frames, attention, k / frames.shape[1], **self.options))
+        return sort_kept(*holitom_select(frames, attention, (k - 0.5) / frames.shape[1], **self.options))

@@ -108,10 +108,16 @@ def test_prunevid_is_its_selection_with_the_budget_as_cluster_ratio(gen, t):
 def test_holitom_is_its_selection_with_retain_ratio_k_over_n(gen, t):
     frames, att, _, batch = clip(gen, t=t)
     kept, tokens = whole(build_pruner("holitom", ratio=0.8).select(batch), batch)
-    want, merged = holitom_select(frames, att, 16 / 81)
+    want, merged = holitom_select(frames, att, 15.5 / 81)
     order = want.argsort()
     assert kept.tolist() == want[order].tolist()
     torch.testing.assert_close(tokens, merged[order], rtol=0, atol=1e-12)
+    if t == 0:  # one frame, all dynamic: exactly the budget (k / N would round up to k + 1 for some k)
+        for ratio in (0.5, 0.7, 0.9, 0.99):
+            n = build_pruner("holitom", ratio=ratio).select(
+                TokenBatch(torch.randn(1, 729, 4), attention=torch.rand(1, 729))
+            )
+            assert n.current.shape[1] == build_pruner("holitom", ratio=ratio).keep_for(729)
 
 
 @pytest.mark.parametrize("ratio, keep", [(0.7, 25), (0.9, 9)])  # 9 x 9 grid, 3 x 3 windows: at least 9 kept
