@@ -17,7 +17,7 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from models import backend_class
-from pruners import FramePruner, LLMPruner, Pruner, TokenBatch, build_pruner
+from pruners import LLMPruner, Pruner, TokenBatch, build_pruner
 
 
 def memory_frames(model: nn.Module) -> int:
@@ -102,15 +102,18 @@ def step_flops(
     lengths = prefill_lengths(in_llm, depth, visual_tokens, text_tokens, num_frames)
     out["llm"] = count_flops(lambda: llm_prefill(model.llm, lengths, device))
     out["pruner"] = 0
-    if isinstance(p, FramePruner):
-        n = (vcfg.image_size // vcfg.patch_size) ** 2
+    if not isinstance(p, LLMPruner) and p.name != "none":  # a vision-side selection, on the inputs it reads
+        side = vcfg.image_size // vcfg.patch_size
+        dim = model.llm.config.hidden_size if p.projected else vcfg.hidden_size
         gen = torch.Generator().manual_seed(0)
         t = memory_frames(model)
         batch = TokenBatch(
-            torch.randn(1, n, vcfg.hidden_size, generator=gen),
-            attention=torch.rand(1, n, generator=gen),
-            history=torch.randn(1, t, n, vcfg.hidden_size, generator=gen),
-            history_attention=torch.rand(1, t, n, generator=gen),
+            torch.randn(1, side * side, dim, generator=gen),
+            attention=torch.rand(1, side * side, generator=gen),
+            history=torch.randn(1, t, side * side, dim, generator=gen),
+            history_attention=torch.rand(1, t, side * side, generator=gen),
+            text=torch.randn(1, 16, dim, generator=gen) if "text" in p.requires else None,  # a 16-token instruction
+            grid=(side, side),
         )
         out["pruner"] = count_flops(lambda: p.select(batch))
     out["total"] = sum(out.values())

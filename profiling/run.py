@@ -33,7 +33,7 @@ from eval.loop import model_settings, pruner_settings
 from eval.paths import ROOT, project_path
 from models import CallRecord, backend_class
 from models.checkpoints import dtype_of
-from models.streamvln import history_indices
+from models.streamvln import StreamVLN, history_indices
 from profiling.flops import memory_frames, step_flops
 from profiling.timers import measure
 from pruners import LLMPruner, TokenBatch, build_pruner
@@ -147,7 +147,7 @@ def efficiency(cfg: DictConfig) -> list[dict]:
                 for phase, value in phases.ms.items():
                     times[p][phase].append(value)
             info[p] = model.last_call
-    overhead = pruner_overhead(pruners, history[2], cfg.repeats, device)
+    overhead = pruner_overhead(pruners, history[2], cfg.repeats, model, device)
     counted = model if checkpoint else None  # a preset's shapes are counted on the meta device
     rows = []
     for p, pruner in pruners.items():
@@ -178,14 +178,36 @@ def efficiency(cfg: DictConfig) -> list[dict]:
     return rows
 
 
-def pruner_overhead(pruners: dict, batch: TokenBatch, repeats: int, device: torch.device | str = "cpu") -> dict:
+def pruner_overhead(pruners: dict, batch: TokenBatch, repeats: int, model, device: torch.device | str = "cpu") -> dict:
     """Median time (ms) of each vision-side pruner's `select` on the measured call's tower
     features; in-LLM pruners run inside the prefill and get None."""
-    return {
-        p: measure(lambda pruner=pruner: pruner.select(batch), repeats=repeats, warmup=1, device=device)["median_ms"]
-        for p, pruner in pruners.items()
-        if p != "none" and not isinstance(pruner, LLMPruner)
-    }
+    out = {}
+    for p, pruner in pruners.items():
+        if p != "none" and not isinstance(pruner, LLMPruner):
+            given = pruner_input(model, batch, pruner)
+            out[p] = measure(lambda: pruner.select(given), repeats=repeats, warmup=1, device=device)["median_ms"]
+    return out
+
+
+def pruner_input(model, batch: TokenBatch, pruner) -> TokenBatch:
+    """`batch` as the backend hands it to `pruner`: StreamVLN's projected tokens where the pruner selects on
+    them (`prune_at: post_projector`, `Pruner.projected`), the instruction's LLM embeddings where it reads them."""
+    project = isinstance(model, StreamVLN) and (model.prune_at == "post_projector" or pruner.projected)
+    if not project and "text" not in pruner.requires:
+        return batch
+    with torch.no_grad():
+        text = None
+        if "text" in pruner.requires:
+            ids = model.tokenizer(model.instruction, add_special_tokens=False).input_ids
+            text = model.llm.get_input_embeddings()(torch.tensor([ids], device=model.device))
+        return TokenBatch(
+            model.mm_projector(batch.features) if project else batch.features,
+            attention=batch.attention,
+            history=model.mm_projector(batch.history) if project else batch.history,
+            history_attention=batch.history_attention,
+            text=text,
+            grid=batch.grid,
+        )
 
 
 def _visual_tokens(model, call: CallRecord, pruner) -> tuple[int, int]:
