@@ -7,8 +7,9 @@ Table 1 times A-MMR (`ours`' selection) per workload against two references meas
 run: (a) a naive A-MMR that recomputes every candidate's max similarity to the whole selected set
 at each step, and (b) the memory floor of incremental A-MMR, `k` matrix-vector products of the
 workload's (M, D) feature matrix. Table 2 times each registered pruner's full step: current frame
-(729 x 1152) plus 8 history frames, pooled and per-frame history budgets; in-LLM pruners (FastV,
-SparseVLM) are timed on their in-LLM work with text-row attention of a Qwen2-7B-shaped layer.
+(729 x 1152) plus 8 history frames, pooled and per-frame history budgets (clip pruners: their own rule
+over the 9 frames, one row); in-LLM pruners (FastV, SparseVLM, PDrop) are timed on their in-LLM work with
+text-row attention of a Qwen2-7B-shaped layer.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import torch
 
 from eval.analysis.markdown import markdown_table
 from profiling.timers import measure
-from pruners import LLMPruner, TokenBatch, build_pruner, list_pruners
+from pruners import ClipPruner, LLMPruner, TokenBatch, build_pruner, list_pruners
 from pruners._common import normalize
 from pruners.ours import a_mmr_select, base_importance
 
@@ -67,6 +68,7 @@ def make_batch(device: torch.device, gen: torch.Generator) -> TokenBatch:
         attention=torch.rand(1, N, generator=gen).to(device),
         history=h,
         history_attention=torch.rand(1, T, N, generator=gen).to(device),
+        text=torch.randn(1, TEXT_TOKENS, D, generator=gen).to(device),  # CDPruner's instruction (its LLM-space proxy)
         grid=(27, 27),
     )
 
@@ -127,6 +129,10 @@ def bench_pruners(device, names, keeps, repeats, max_call_s, gen) -> list[str]:
                         return p.prune_in_llm(layer, attn, hidden, visual)
 
                     label = "in-LLM, first stage"
+                elif isinstance(p, ClipPruner):  # its own budget over the clip: one row
+                    if budget == "per_frame":
+                        continue
+                    step, label = (lambda p=p: p.select(batch)), "clip (own rule)"
                 else:
                     step, label = (lambda p=p: p.select(batch)), budget
                 once = time.perf_counter()
