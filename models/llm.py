@@ -149,11 +149,16 @@ class LayerwiseLM:
             )
             if active and idx in pruner.llm_layers:
                 rows = torch.arange(h.shape[1] - n_text, h.shape[1], device=h.device)
-                if pruner.attention_from == "next":
-                    attn = self._next_attention(idx, h, cache, pos, rows, renumber)
+                if pruner.attention_from == "keys":
+                    keys = cache.layers[idx].keys[:, :, past:]  # (B, H_kv, L, d) this prefill's, rotated
+                    keys = keys.transpose(1, 2).flatten(2)  # (B, L, H_kv * d)
+                    out = pruner.prune_with_keys(idx, keys, self.model.norm(h), h, visual_index)
                 else:
-                    attn = self._text_attention(layer, idx, h_in, cache, pos, rows, past)
-                out = pruner.prune_in_llm(idx, attn, h, visual_index)
+                    if pruner.attention_from == "next":
+                        attn = self._next_attention(idx, h, cache, pos, rows, renumber)
+                    else:
+                        attn = self._text_attention(layer, idx, h_in, cache, pos, rows, past)
+                    out = pruner.prune_in_llm(idx, attn, h, visual_index)
                 h, pos, visual_index = _apply_prune(h, pos, visual_index, out.keep[0], out.extra, n_text)
                 key = None  # new positions
         return self.lm.lm_head(self.model.norm(h[:, -1]))

@@ -114,6 +114,7 @@ def bench_pruners(device, names, keeps, repeats, max_call_s, gen) -> list[str]:
     length = 3 + (T + 1) * N + TEXT_TOKENS
     hidden = torch.randn(1, length, 256, generator=gen).to(device)
     attn = torch.rand(1, LLM_HEADS, TEXT_TOKENS, length, generator=gen).softmax(-1).to(device)
+    keys = torch.randn(1, length, 512, generator=gen).to(device)  # Qwen2-7B: 4 KV heads of 128
     visual = torch.arange(3, 3 + (T + 1) * N, device=device)
     for name in names:
         for budget in ("pooled", "per_frame"):
@@ -126,6 +127,8 @@ def bench_pruners(device, names, keeps, repeats, max_call_s, gen) -> list[str]:
 
                     def step(p=p, layer=layer):
                         p.prepare_llm(hidden, visual, num_frames=T + 1)
+                        if p.attention_from == "keys":  # DART: the layer's keys and final-norm states
+                            return p.prune_with_keys(layer, keys, hidden, hidden, visual)
                         return p.prune_in_llm(layer, attn, hidden, visual)
 
                     label = "in-LLM, first stage"

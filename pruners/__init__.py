@@ -5,6 +5,7 @@
 
 from . import (  # noqa: F401  (registers)
     cdpruner,
+    dart,
     divprune,
     dycoke,
     fastervlm,

@@ -201,9 +201,10 @@ class LLMPruner(Pruner):
     attention rows and output. `prepare_llm` starts each prefill and fixes the budget: `keep` per
     frame times the number of frames among the visual tokens. `renumber_positions`: whether the
     tokens after a pruning layer get contiguous positions (SparseVLM v1.5) or keep theirs (FastV).
-    `attention_from`: `"layer"`, the pruning layer's own attention (FastV, SparseVLM), or `"next"`,
+    `attention_from`: `"layer"`, the pruning layer's own attention (FastV, SparseVLM), `"next"`,
     the attention the next layer's normalisation and query / key projections give over the pruning
-    layer's output (PyramidDrop's ranking).
+    layer's output (PyramidDrop's ranking), or `"keys"`: no attention; the backend calls
+    `prune_with_keys` with the layer's post-RoPE keys and the LLM's final norm of its output (DART).
     """
 
     renumber_positions: ClassVar[bool] = False
@@ -229,4 +230,12 @@ class LLMPruner(Pruner):
         `(B, H, T, L)`: that layer's (or, with `attention_from = "next"`, the next layer's) attention
         probabilities from the T text tokens after the last visual token to all L tokens of this
         prefill; hidden `(B, L, C)`: the layer's output."""
+        raise NotImplementedError
+
+    def prune_with_keys(
+        self, layer: int, keys: Tensor, normed: Tensor, hidden: Tensor, visual_index: Tensor
+    ) -> LLMPrune:
+        """`prune_in_llm` for `attention_from = "keys"`: keys `(B, L, Dk)`, the layer's post-RoPE keys of this
+        prefill's L tokens with the KV heads concatenated; normed `(B, L, C)`, the LLM's final norm of the
+        layer's output `hidden` `(B, L, C)`."""
         raise NotImplementedError

@@ -6,6 +6,9 @@ import torch
 from torch import Tensor
 
 from ._common import check_tensor, compute_dtype, cosine, topk_lowest_index
+from .base import LLMPruner
+from .registry import register_pruner
+from .types import LLMPrune
 
 
 def _check_int(name: str, value: object, low: int, high: int | None = None) -> int:
@@ -113,3 +116,49 @@ def dart_select(
         pick = topk_lowest_index(-row.masked_fill(kept, float("inf")), token_topk)  # smallest cosines
         kept[pick] = True
     return kept.nonzero().squeeze(-1)
+
+
+@register_pruner("dart")
+class DARTPruner(LLMPruner):
+    """DART in the LLM: after decoder `layer` (upstream K = 2: after layer index 1), `dart_select` on this
+    prefill's sequence with the visual tokens as its image (every visual token of the call, memory and current
+    frame, in order; text between visual spans is left out of the pivot pool) and the text after the last one
+    as its text; `token_topk = dart_token_topk(budget)` with the per-frame budget times the frames (capped by
+    the pool). Kept tokens keep their positions, as upstream (`position_ids = keep_indexs`); the caches of the
+    layers up to `layer` keep every token. `keys` are layer `layer`'s post-RoPE keys of this prefill, KV heads
+    concatenated; `normed` the LLM's final norm of its output."""
+
+    attention_from = "keys"
+
+    def __init__(self, layer: int = 1, pivot_image: int = 4, pivot_text: int = 4, **kwargs):
+        super().__init__(**kwargs)
+        self.llm_layers = (_check_int("layer", layer, 0),)
+        self.pivot_image, self.pivot_text = _check_pivots(pivot_image, pivot_text)
+
+    def _counts(self, visual_tokens: int, budget: int) -> tuple[int, int]:
+        """(image pivots, token_topk) for `visual_tokens` visual tokens and a budget of `budget`."""
+        pivots = min(self.pivot_image, visual_tokens)
+        per = pivots + self.pivot_text
+        return pivots, min(budget // per, (visual_tokens - pivots) // per)
+
+    def visual_counts(self, visual_tokens: int, num_frames: int = 1) -> tuple[int, ...]:
+        budget = self.keep_for(visual_tokens // num_frames) * num_frames
+        pivots, topk = self._counts(visual_tokens, budget)
+        return (pivots + (pivots + self.pivot_text) * topk,)
+
+    def prune_with_keys(
+        self, layer: int, keys: Tensor, normed: Tensor, hidden: Tensor, visual_index: Tensor
+    ) -> LLMPrune:
+        """keys `(B, L, Dk)`, normed `(B, L, C)` over this prefill's L tokens, visual_index `(V,)`."""
+        if layer not in self.llm_layers:
+            raise ValueError(f"dart prunes after layer {self.llm_layers[0]}, got layer {layer}")
+        v, length = int(visual_index.numel()), hidden.shape[1]
+        start, end = int(visual_index[0]), int(visual_index[-1]) + 1
+        dev = hidden.device
+        order = torch.cat([torch.arange(start, device=dev), visual_index, torch.arange(end, length, device=dev)])
+        pivots, topk = self._counts(v, self.budget)
+        text = length - end
+        kept = dart_select(
+            normed[0, order], keys[0, order], start, v, topk, pivots, min(self.pivot_text, text)
+        )  # fmt: skip
+        return LLMPrune(kept[None])

@@ -201,8 +201,13 @@ def test_every_llm_pruner_prunes_20000_visual_tokens_at_each_of_its_layers(name)
     pruner.prepare_llm(embeds, visual, num_frames=20)
     hidden, counts = embeds, []
     for layer in pruner.llm_layers:
-        attn = torch.rand(1, heads, text, hidden.shape[1], generator=gen).softmax(dim=-1)  # (B, H, T, L)
-        out = pruner.prune_in_llm(layer, attn, hidden, visual)
+        if pruner.attention_from == "keys":  # DART: post-RoPE keys and the final-norm hidden states
+            out = pruner.prune_with_keys(
+                layer, torch.randn(1, hidden.shape[1], c, generator=gen), hidden, hidden, visual
+            )
+        else:
+            attn = torch.rand(1, heads, text, hidden.shape[1], generator=gen).softmax(dim=-1)  # (B, H, T, L)
+            out = pruner.prune_in_llm(layer, attn, hidden, visual)
         keep = out.keep[0]
         assert (
             keep.unique().numel() == keep.numel() and bool((keep.diff() > 0).all()) and int(keep[-1]) < visual.numel()

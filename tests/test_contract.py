@@ -52,7 +52,7 @@ def test_registry_matches_config_files():
 
 
 def test_unknown_and_duplicate_names():
-    with pytest.raises(KeyError, match="valid names: cdpruner, divprune"):
+    with pytest.raises(KeyError, match="valid names: cdpruner, dart, divprune"):
         build_pruner("nope")
     with pytest.raises(ValueError, match="already registered"):
         register_pruner("ours")(type("X", (), {}))
@@ -172,10 +172,14 @@ def test_llm_pruners_keep_every_token_before_the_llm_and_prune_inside(gen, name)
     p.prepare_llm(emb, vis, num_frames=4)
     assert p.budget == 4 * keep_count(49, 0.8)
     attn = torch.rand(1, 2, n_text, emb.shape[1], generator=gen, dtype=torch.float64).softmax(-1)
-    out = p.prune_in_llm(p.llm_layers[0], attn, emb, vis)
+    if p.attention_from == "keys":  # DART: the layer's keys and the final norm of its output instead
+        keys = torch.randn(1, emb.shape[1], 8, generator=gen, dtype=torch.float64)
+        out = p.prune_with_keys(p.llm_layers[0], keys, emb, emb, vis)
+    else:
+        out = p.prune_in_llm(p.llm_layers[0], attn, emb, vis)
     assert len(set(out.keep[0].tolist())) == out.keep.shape[1] and int(out.keep.max()) < n_vis
-    if name == "fastv":
-        assert out.keep.shape[1] == p.budget
+    if name in ("fastv", "dart"):
+        assert out.keep.shape[1] == p.visual_counts(n_vis, num_frames=4)[0] >= p.budget * (name == "fastv")
 
 
 def test_requires_attention_is_reported(gen):

@@ -1,4 +1,4 @@
-"""The layer-by-layer LM runner: equal to transformers' forward, and in-LLM pruning (FastV, SparseVLM, PDrop)."""
+"""The layer-by-layer LM runner: equal to transformers' forward, and in-LLM pruning (FastV, SparseVLM, PDrop, DART)."""
 
 import numpy as np
 import pytest
@@ -8,6 +8,7 @@ from transformers import DynamicCache, Qwen2Config, Qwen2ForCausalLM
 from models import build_backend
 from models.llm import LayerwiseLM, hidden_at
 from pruners import build_pruner
+from pruners.dart import dart_select
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +69,30 @@ def test_fastv_equals_dropping_tokens_after_layer_k_minus_1(lm):
     assert step.shape == (1, 50) and run.next_position == 41
 
 
+@pytest.mark.parametrize("past", [0, 9])  # a second call of a window: the keys of this prefill only
+def test_dart_equals_its_selection_on_layer_k_minus_1_keys_and_normed_states(lm, past):
+    emb = torch.randn(1, past + 60, 32)
+    visual = torch.arange(past + 5, past + 53)  # 48 visual tokens of 2 frames, then 7 text tokens
+    pruner = build_pruner("dart", ratio=0.75, layer=1)  # budget 2 x 6 = 12: token_topk 1, 4 + 8 kept
+    run = LayerwiseLM(lm)
+    cache = DynamicCache()
+    if past:
+        run.forward(emb[:, :past], cache)
+    got = run.forward(emb[:, past:], cache, pruner, visual - past, num_frames=2)
+    with torch.no_grad():
+        out = lm(inputs_embeds=emb, output_hidden_states=True, use_cache=True)
+    h = out.hidden_states[2][:, past:]  # layer 1's output for this call
+    keys = out.past_key_values.layers[1].keys[0, :, past:].transpose(0, 1).flatten(1)  # (L, H_kv * d), rotated
+    kept = dart_select(lm.model.norm(h)[0], keys, 5, 48, 1) + 5
+    order = torch.cat([torch.arange(5), kept, torch.arange(53, 60)])
+    pos = order[None] + past  # kept tokens keep their positions
+    ref = continue_from(lm, torch.cat([out.hidden_states[2][:, :past], h[:, order]], dim=1),
+                        torch.cat([torch.arange(past)[None], pos], dim=1), 2)  # fmt: skip
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+    assert kept.numel() == pruner.visual_counts(48, num_frames=2)[0] == 12
+    assert [cache.get_seq_length(i) for i in range(4)] == [past + 60] * 2 + [past + 24] * 2
+
+
 def test_sparsevlm_prunes_in_stages_and_decodes(lm):
     lm_big = lm
     emb = torch.randn(1, 3 + 2 * 49 + 8, 32)
@@ -90,6 +115,7 @@ def test_sparsevlm_prunes_in_stages_and_decodes(lm):
         ("sparsevlm", {"layers": (0, 1, 2)}),
         ("sparsevlm", {"layers": (0, 1)}),
         ("pdrop", {"layers": (0, 1)}),
+        ("dart", {}),
     ],
 )
 def test_backend_runs_in_llm_pruners(name, kw):
