@@ -102,7 +102,7 @@ def step_flops(
     lengths = prefill_lengths(in_llm, depth, visual_tokens, text_tokens, num_frames)
     out["llm"] = count_flops(lambda: llm_prefill(model.llm, lengths, device))
     out["pruner"] = 0
-    if not isinstance(p, LLMPruner) and p.name != "none":  # a vision-side selection, on the inputs it reads
+    if p is not None and not isinstance(p, LLMPruner) and p.name != "none":  # a vision-side selection, on its inputs
         side = vcfg.image_size // vcfg.patch_size
         dim = model.llm.config.hidden_size if p.projected else vcfg.hidden_size
         gen = torch.Generator().manual_seed(0)

@@ -3,6 +3,7 @@ model:
   preset: tiny
   checkpoint: zoo/streamvln_zoo_miniworld
   dtype: float32
+  vision_tower: null
   device: cpu
   spatial_pool: null
   prune_at: pre_projector
