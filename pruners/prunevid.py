@@ -143,6 +143,7 @@ def prunevid_select(
     k: int = 7,
     temporal_noise: Tensor | None = None,
     spatial_noise: Tensor | None = None,
+    spatial_k: int | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """PruneVid before the LLM: temporal segmentation, static/dynamic split, DPC-KNN merging.
 
@@ -166,6 +167,8 @@ def prunevid_select(
     noise (`torch.rand * 1e-6` per call; None = zeros): the static set of a segment uses row s, a
     frame's dynamic set its own row. Budget: adaptive, no count (all dynamic: int(N *
     cluster_ratio) per frame). Needs T >= k (upstream's temporal top-k crashes), k <= 15.
+    `spatial_k` (None: k) is the DPC-KNN k of the token sets alone (upstream hard-codes 7 there and
+    passes its k = 7 to the temporal step; a clip shorter than 7 frames needs a smaller temporal k).
 
     Differences from upstream `merge_frames_dynamic` (Visual-AI/PruneVid; LightCompress
     `prunevid.py`): float64 in, float64 distances (upstream casts to float32); exact pairwise
@@ -188,6 +191,11 @@ def prunevid_select(
     cluster_ratio = _check_real("cluster_ratio", cluster_ratio, 1.0 / MIN_CLUSTER_TOKENS, 1.0)
     if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= min(t, MIN_CLUSTER_TOKENS):
         raise ValueError(f"k must be an int in [1, {min(t, MIN_CLUSTER_TOKENS)}] (T = {t}, upstream uses 7), got {k!r}")
+    spatial_k = k if spatial_k is None else spatial_k
+    if isinstance(spatial_k, bool) or not isinstance(spatial_k, int) or not 1 <= spatial_k <= MIN_CLUSTER_TOKENS:
+        raise ValueError(
+            f"spatial_k must be an int in [1, {MIN_CLUSTER_TOKENS}] or None (upstream 7), got {spatial_k!r}"
+        )
     dt, dev = compute_dtype(features), features.device
     x = features.to(dt)  # (T, N, D)
     t_noise = _check_noise("temporal_noise", temporal_noise, (t,), dt, dev)
@@ -206,11 +214,13 @@ def prunevid_select(
             static = torch.zeros(n, dtype=torch.bool, device=dev)
         pos = torch.arange(n, device=dev)
         spos, dpos = pos[static], pos[~static]
-        idx, tok = _merge(seg[:, spos].mean(dim=0)[None], spos[None], cluster_ratio, k, s_noise[start, spos][None])
+        idx, tok = _merge(
+            seg[:, spos].mean(dim=0)[None], spos[None], cluster_ratio, spatial_k, s_noise[start, spos][None]
+        )
         kept.append(idx[0] + start * n)
         tokens.append(tok[0])
         frames = torch.arange(start, start + w, device=dev)[:, None]
-        idx, tok = _merge(seg[:, dpos], dpos.expand(w, -1), cluster_ratio, k, s_noise[start : start + w, dpos])
+        idx, tok = _merge(seg[:, dpos], dpos.expand(w, -1), cluster_ratio, spatial_k, s_noise[start : start + w, dpos])
         kept.append((idx + frames * n).flatten())
         tokens.append(tok.reshape(-1, d))
         rows.append((w, kept[-2].numel(), kept[-1].numel()))
@@ -269,8 +279,9 @@ class PruneVidPruner(ClipPruner):
 
     `cluster_ratio = max(k / N, 1 / 15)` (an all-dynamic frame keeps `int(N * cluster_ratio)` = the
     per-frame budget; below 1/15 upstream's 15-token sets get no cluster), static merging removes
-    more. For short clips (one frame; the early steps of an episode) the temporal cluster count is
-    at least 1 and the DPC-KNN `k` at most the frame count (upstream raises). Density noise is zero.
+    more. For short clips (one frame; most calls of a StreamVLN window) the temporal cluster count is
+    at least 1 and the temporal DPC-KNN `k` at most the frame count (upstream raises); the token sets'
+    DPC-KNN keeps `k`. Density noise is zero.
     The in-LLM stage (`prunevid_llm_select`) is not wired."""
 
     def __init__(self, temporal_segment_ratio: float = 0.25, tau: float = 0.8, k: int = 7, **kwargs):
@@ -284,5 +295,5 @@ class PruneVidPruner(ClipPruner):
     def clip(self, frames, attention, global_token, k, grid):
         f, n, _ = frames.shape
         ratio = self.temporal_segment_ratio if int(f * self.temporal_segment_ratio) >= 1 else 1.0
-        kept, tokens, _ = prunevid_select(frames, ratio, self.tau, max(k / n, 1 / 15), min(self.k, f))
+        kept, tokens, _ = prunevid_select(frames, ratio, self.tau, max(k / n, 1 / 15), min(self.k, f), spatial_k=self.k)
         return sort_kept(kept, tokens)

@@ -98,7 +98,7 @@ def test_prunevid_is_its_selection_with_the_budget_as_cluster_ratio(gen, t):
     batch = TokenBatch(frames[-1:], history=frames[None, :-1] if t else None, grid=(9, 9))
     kept, tokens = whole(build_pruner("prunevid", ratio=0.8).select(batch), batch)
     ratio = 0.25 if int((t + 1) * 0.25) >= 1 else 1.0
-    want, merged, _ = prunevid_select(frames, ratio, 0.8, 16 / 81, min(7, t + 1))
+    want, merged, _ = prunevid_select(frames, ratio, 0.8, 16 / 81, min(7, t + 1), spatial_k=7)
     order = want.argsort()
     assert kept.tolist() == want[order].tolist()
     torch.testing.assert_close(tokens, merged[order], rtol=0, atol=1e-12)

@@ -106,11 +106,12 @@ def ref_merge(x, positions, ratio, k, noise):
     return [positions[c] for c in centers], means
 
 
-def ref_prunevid(f, seg_ratio=0.25, tau=0.8, ratio=0.5, k=7, t_noise=None, s_noise=None):
+def ref_prunevid(f, seg_ratio=0.25, tau=0.8, ratio=0.5, k=7, t_noise=None, s_noise=None, spatial_k=None):
     t, n, d = f.shape
+    temporal_k, k = k, k if spatial_k is None else spatial_k
     t_noise = np.zeros(t) if t_noise is None else t_noise
     s_noise = np.zeros((t, n)) if s_noise is None else s_noise
-    _, labels = ref_dpc(f.mean(axis=1), int(t * seg_ratio), k, t_noise)
+    _, labels = ref_dpc(f.mean(axis=1), int(t * seg_ratio), temporal_k, t_noise)
     labels = ref_refine(labels)
     lengths = []
     for i in range(t):
@@ -182,6 +183,7 @@ def check(x, **kw):
         tau=kw.get("tau", 0.8),
         ratio=kw.get("cluster_ratio", 0.5),
         k=kw.get("k", 7),
+        spatial_k=kw.get("spatial_k"),
     )
     noise = {}
     if kw.get("temporal_noise") is not None:
@@ -402,3 +404,16 @@ def test_llm_select_bad_input_names_argument(kwargs, name):
     args.update(kwargs)
     with pytest.raises(ValueError, match=name):
         prunevid_llm_select(**args)
+
+
+@pytest.mark.parametrize("t, k", [(1, 1), (3, 3), (5, 2)])
+def test_short_clips_keep_the_token_sets_k_apart_from_the_temporal_k(gen, t, k):
+    x = torch.randn(t, 30, 6, generator=gen, dtype=torch.float64)
+    x[1:] = x[0] + 0.01 * torch.randn(t - 1, 30, 6, generator=gen, dtype=torch.float64)  # static positions
+    kw = dict(temporal_segment_ratio=1.0, cluster_ratio=0.3, k=k)
+    kept7 = check(x, spatial_k=7, **kw)[0]
+    assert torch.equal(check(x, spatial_k=None, **kw)[0], prunevid_select(x, **kw)[0])
+    if t == 1:  # k = 1 makes every density equal: the first tokens become the centers, spatial_k = 7 does not
+        assert prunevid_select(x, **kw)[0].tolist() == list(range(9)) and kept7.tolist() != list(range(9))
+    with pytest.raises(ValueError, match="spatial_k"):
+        prunevid_select(x, spatial_k=16, **kw)
