@@ -199,3 +199,12 @@ class OursMerge(OursPruner):
     """Ablation: A-MMR selection, then every pruned token merged into its most similar kept token."""
 
     merge = True
+
+
+@register_pruner("ours_attention")
+class OursAttention(OursPruner):
+    """The method with `importance="attention"` (the tower attention each token receives, min-max normalised,
+    for Eq. 1's global-token cosine): a configuration of `ours`, registered so that it is a row of its own."""
+
+    def __init__(self, importance: str = "attention", **kwargs):
+        super().__init__(importance=importance, **kwargs)

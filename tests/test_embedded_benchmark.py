@@ -13,7 +13,7 @@ evaluations, main, parse, summaries = (BENCHMARK[k] for k in ("evaluations", "ma
 def test_the_runs_are_unpruned_then_every_pruner_at_every_ratio_into_named_folders(tmp_path):
     args = parse(["--runs", str(tmp_path), "--checkpoint", "ckpt", "--episodes", "7"])
     runs = evaluations(args)
-    assert len(runs) == 1 + 20 * 3 and runs[0][0] == "none_r0" and runs[1][0] == "ours_r0.7"
+    assert len(runs) == 1 + 21 * 3 and runs[0][0] == "none_r0" and runs[1][0] == "ours_r0.7"
     names = [name for name, _ in runs]
     assert len(set(names)) == len(names) and "ours_semantics_only_r0.9" in names
     for name, command in runs:
@@ -28,7 +28,7 @@ def test_the_runs_are_unpruned_then_every_pruner_at_every_ratio_into_named_folde
     assert {"--paths", f"{tmp_path}/none_r0", "--episodes", "7", "0.8"} <= set(steps["coverage"])
     assert (
         "pruners=[none,ours,sparsevlm,divprune,vispruner,fastv,visionzip,tome,pdrop,random,ours_diversity_only,"
-        "ours_semantics_only,ours_merge,fastervlm,cdpruner,dycoke,fastvid,prunevid,holitom,mustdrop,dart]"
+        "ours_semantics_only,ours_merge,ours_attention,fastervlm,cdpruner,dycoke,fastvid,prunevid,holitom,mustdrop,dart]"
         in steps["efficiency"]
     )
     assert {"pruner_args.sparsevlm.layers=[0,1]", "+pruner_args.pdrop.renumber=false"} <= set(steps["efficiency"])

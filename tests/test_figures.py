@@ -168,7 +168,9 @@ def test_token_figure_from_synthetic_frames(model, tmp_path):
     assert png_size(out) == inches((4 * vt.CELL_INCHES, 3 * vt.CELL_INCHES + 0.5), 20)  # 4 frames x 3 pruners, a title
     with pytest.raises(ValueError, match="'sparsevlm' prunes inside the LLM.*vision-side pruners: cdpruner, divprune"):
         vt.make_pruner("sparsevlm", 0.9)
-    with pytest.raises(FileNotFoundError, match="no pruner config .*conf/pruner/nope.yaml; valid pruners: cdpruner, dart, divprune"):
+    with pytest.raises(
+        FileNotFoundError, match="no pruner config .*conf/pruner/nope.yaml; valid pruners: cdpruner, dart, divprune"
+    ):
         vt.make_pruner("nope", 0.9)
 
 

@@ -14,5 +14,5 @@ out_dir: ${paths.output_dir}/embedded
 hydra:
   sweeper:
     params:
-      pruner: ours,sparsevlm,divprune,vispruner,fastv,visionzip,tome,pdrop,random,ours_diversity_only,ours_semantics_only,ours_merge,fastervlm,cdpruner,dycoke,fastvid,prunevid,holitom,mustdrop,dart
+      pruner: ours,sparsevlm,divprune,vispruner,fastv,visionzip,tome,pdrop,random,ours_diversity_only,ours_semantics_only,ours_merge,ours_attention,fastervlm,cdpruner,dycoke,fastvid,prunevid,holitom,mustdrop,dart
       ratio: 0.7,0.8,0.9

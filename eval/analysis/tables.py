@@ -50,6 +50,15 @@ DISPLAY = {
     "tome": "ToMe",
     "pdrop": "PDrop",
     "random": "Random",
+    "ours_attention": "Ours (attention importance)",
+    "fastervlm": "FasterVLM",
+    "cdpruner": "CDPruner",
+    "dycoke": "DyCoke",
+    "fastvid": "FastVID",
+    "prunevid": "PruneVid",
+    "holitom": "HoliTom",
+    "mustdrop": "MustDrop",
+    "dart": "DART",
 }
 RUN_FILES = ("config.yaml", "summary.json", "episodes.jsonl", "failed.txt")
 CSV_FIELDS = (
