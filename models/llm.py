@@ -21,11 +21,17 @@ from .compat import cache_argument
 
 
 def check_llm_pruner(pruner, depth: int) -> None:
-    """An in-LLM pruner must prune after a layer that has layers after it."""
+    """An in-LLM pruner must prune after a layer that has layers after it; a decode-time selection must come
+    before a layer of the LLM that has one before it."""
     if isinstance(pruner, LLMPruner) and max(pruner.llm_layers) >= depth - 1:
         raise ValueError(
             f"pruner {pruner.name!r} prunes after decoder layers {pruner.llm_layers}, but the LLM has "
             f"{depth} layers (valid: 0..{depth - 2}); set its layers for this model"
+        )
+    if pruner.decode_layer is not None and not 1 <= pruner.decode_layer <= depth - 1:
+        raise ValueError(
+            f"pruner {pruner.name!r} selects the visual KV before decoder layer {pruner.decode_layer}, but the LLM "
+            f"has {depth} layers (valid: 1..{depth - 1}); set its kv_layer for this model"
         )
 
 
@@ -67,10 +73,34 @@ class LayerwiseLM:
         self.model = lm.model
         self.layers = lm.model.layers
         self.next_position = 0
+        self.decode_visual: Tensor | None = None
 
     def reset(self) -> None:
         """Start of a window: positions count from 0 again (the caller drops the cache)."""
         self.next_position = 0
+        self.decode_visual = None  # the last prefill's visual positions in the cache
+
+    def _decode_mask(
+        self, pruner, layer: nn.Module, idx: int, h_in: Tensor, cache: DynamicCache, pos: Tensor
+    ) -> Tensor | None:
+        """A decode step's additive mask `(1, 1, 1, S)` over the S cached keys for the layers from
+        `pruner.decode_layer` on: the visual keys `decode_select` leaves out get -inf (None: all kept). Its input
+        is layer `idx`'s head-mean attention of the step's query to the last prefill's visual keys."""
+        length = cache.get_seq_length(idx)
+        attn = layer.self_attn
+        x = layer.input_layernorm(h_in)
+        q = attn.q_proj(x).view(1, 1, -1, attn.head_dim).transpose(1, 2)
+        cos, sin = self.model.rotary_emb(x, pos)
+        probs = _probabilities(
+            _rotate(q, cos, sin), cache.layers[idx].keys, attn.scaling, pos.new_tensor([length - 1]), 0
+        )
+        kept = pruner.decode_select(probs[0, :, 0, self.decode_visual].mean(dim=0))  # (V,) -> (k,) or None
+        if kept is None:
+            return None
+        mask = torch.zeros(1, 1, 1, length, dtype=h_in.dtype, device=h_in.device)
+        mask[..., self.decode_visual] = float("-inf")
+        mask[..., self.decode_visual[kept]] = 0.0
+        return mask
 
     def _text_attention(
         self, layer: nn.Module, idx: int, h_in: Tensor, cache: DynamicCache, pos: Tensor, rows: Tensor, past: int
@@ -125,12 +155,18 @@ class LayerwiseLM:
         offsets = torch.arange(n, device=h.device) if positions is None else positions.to(h.device)
         pos = (self.next_position + offsets)[None]
         self.next_position += int(offsets[-1]) + 1
-        active = pruner is not None and visual_index is not None and n > 1
+        decode_at = None if pruner is None else pruner.decode_layer
+        if decode_at is not None and n > 1 and visual_index is not None:  # this prefill's visual keys, for decoding
+            self.decode_visual = cache.get_seq_length(0) + visual_index
+            pruner.start_decode()
+        decoding = decode_at is not None and n == 1 and self.decode_visual is not None
+        active = isinstance(pruner, LLMPruner) and visual_index is not None and n > 1
         if active:
             pruner.prepare_llm(embeds, visual_index, num_frames)
             n_text = n - int(visual_index[-1]) - 1  # the text after the visual tokens is never pruned
         renumber = pruner is not None and pruner.renumber_positions  # decode too: per-layer cache length
         rope, mask, key = None, None, None  # RoPE and the causal mask, shared by layers of one length and past
+        previous_layer, previous_in = None, None  # the layer before this one and its input (decode-time selection)
         for idx, layer in enumerate(self.layers):
             past = cache.get_seq_length(idx)
             if renumber:
@@ -138,6 +174,8 @@ class LayerwiseLM:
             if key != (past, h.shape[1]) or renumber:
                 key = (past, h.shape[1])
                 rope, mask = self.model.rotary_emb(h, pos), _causal_mask(self.model.config, past, h.shape[1], h)
+            if decoding and idx == decode_at:
+                mask = self._decode_mask(pruner, previous_layer, idx - 1, previous_in, cache, pos)
             h_in = h
             h = layer(
                 h,
@@ -147,6 +185,7 @@ class LayerwiseLM:
                 use_cache=True,
                 position_embeddings=rope,
             )
+            previous_layer, previous_in = layer, h_in
             if active and idx in pruner.llm_layers:
                 rows = torch.arange(h.shape[1] - n_text, h.shape[1], device=h.device)
                 if pruner.attention_from == "keys":

@@ -608,7 +608,8 @@ class StreamVLN(Backend):
         begin a STOP; keeps the window state. An in-LLM pruner prunes the prefill's visual tokens."""
         offsets = torch.arange(new.shape[1], device=new.device) if offsets is None else offsets
         win = self.win
-        pruner = self.pruner if isinstance(self.pruner, LLMPruner) and self.pruning(self.grid**2) else None
+        in_llm = isinstance(self.pruner, LLMPruner) or self.pruner.decode_layer is not None
+        pruner = self.pruner if in_llm and self.pruning(self.grid**2) else None
         if self.kv_cache:
             if win.cache is None:
                 win.cache = DynamicCache()

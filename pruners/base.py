@@ -36,6 +36,8 @@ class Pruner:
     llm_layers: ClassVar[tuple[int, ...]] = ()
     projected: ClassVar[bool] = False  # selects on the projector's outputs (its upstream inputs are LLM-space)
     needs_pooler: bool = False  # its global token must be the tower's pooling-head output (`ours` importance=pooler)
+    renumber_positions: ClassVar[bool] = False  # in the LLM: tokens after a pruning layer get contiguous positions
+    decode_layer: int | None = None  # a decode-time selection of the visual KV before this decoder layer (DyCoke)
 
     def __init__(self, ratio: float = 0.9, keep: int | None = None, history_budget: str = "pooled", seed: int = 0):
         self.ratio = check_fraction("ratio", ratio, high_open=True)
@@ -53,6 +55,15 @@ class Pruner:
 
     def reset(self) -> None:
         """Start of an episode: drop any per-episode state."""
+
+    def start_decode(self) -> None:
+        """A prefill ended (with `decode_layer` set): the next `decode_select` is the first of its decoding."""
+
+    def decode_select(self, attention: Tensor) -> Tensor | None:
+        """With `decode_layer` set, at each decode step: the step's query's head-mean attention at layer
+        `decode_layer - 1` to the last prefill's V visual keys `(V,)` -> the visual positions `(k,)` that layers
+        `decode_layer`.. attend to at this step, or None (all of them)."""
+        raise NotImplementedError
 
     def select(self, batch: TokenBatch) -> Selection:
         missing = [f for f in self.requires if getattr(batch, f) is None]
@@ -207,7 +218,6 @@ class LLMPruner(Pruner):
     `prune_with_keys` with the layer's post-RoPE keys and the LLM's final norm of its output (DART).
     """
 
-    renumber_positions: ClassVar[bool] = False
     attention_from: ClassVar[str] = "layer"
 
     def prepare_llm(self, inputs_embeds: Tensor, visual_index: Tensor, num_frames: int = 1) -> None:

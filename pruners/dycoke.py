@@ -106,13 +106,31 @@ def dycoke_kv_select(
 
 @register_pruner("dycoke")
 class DyCokePruner(ClipPruner):
-    """DyCoke's temporal token merging (stage 1) on the clip of history frames and the current frame.
+    """DyCoke on the clip of history frames and the current frame: temporal token merging (stage 1) before the
+    LLM, and dynamic KV-cache pruning (stage 2) at every decode step.
 
-    `dycoke_ttm` with its per-pruned-frame `keep` = the per-frame budget; the frames it does not prune
-    keep all N tokens, so DyCoke keeps more than the budget (the tables' kept counts say so).
-    Differences from upstream, for an agent: a clip of fewer than 5 frames (upstream crashes) keeps
-    every token; in an odd clip upstream drops the last frame, which is the current view here, so it
-    keeps that frame whole. Stage 2 (decode-time KV selection, `dycoke_kv_select`) is not wired."""
+    Stage 1: `dycoke_ttm` with its per-pruned-frame `keep` = the per-frame budget; the frames it does not prune
+    keep all N tokens, so DyCoke keeps more than the budget (the tables' kept counts say so). Differences from
+    upstream, for an agent: a clip of fewer than 5 frames (upstream crashes) keeps every token; in an odd clip
+    upstream drops the last frame, which is the current view here, so it keeps that frame whole.
+    Stage 2 (`kv_prune`): before decoder layer `kv_layer` (upstream `dycoke_l` = 3) of each decode step,
+    `dycoke_kv_select` on layer `kv_layer - 1`'s head-mean attention of the step's query to the last prefill's
+    visual keys (against the previous step's); layers `kv_layer`.. then attend to the selected `int(V (1 -
+    kv_ratio))` visual keys, or, when the attention is as before (cosine >= `kv_threshold`), to all of them,
+    as upstream clears its selection then. The KV cache keeps every entry."""
+
+    def __init__(
+        self, kv_prune: bool = True, kv_layer: int = 3, kv_ratio: float = 0.8, kv_threshold: float = 0.9, **kwargs
+    ):
+        super().__init__(**kwargs)
+        if isinstance(kv_layer, bool) or not isinstance(kv_layer, int) or kv_layer < 1:
+            raise ValueError(
+                f"kv_layer must be an int >= 1 (a layer after the one whose attention it reads), got {kv_layer!r}"
+            )
+        self.kv_ratio = check_fraction("kv_ratio", kv_ratio)
+        self.kv_threshold = check_fraction("kv_threshold", kv_threshold)
+        self.decode_layer = kv_layer if kv_prune else None
+        self._previous: Tensor | None = None
 
     def clip(self, frames, attention, global_token, k, grid):
         f, n, _ = frames.shape
@@ -122,3 +140,11 @@ class DyCokePruner(ClipPruner):
         if f % 2:
             kept = torch.cat([kept, torch.arange((f - 1) * n, f * n, device=frames.device)])
         return kept.sort().values, None
+
+    def start_decode(self) -> None:
+        self._previous = None
+
+    def decode_select(self, attention: Tensor) -> Tensor | None:
+        kept = dycoke_kv_select(attention, self._previous, self.kv_ratio, self.kv_threshold)
+        self._previous = attention
+        return kept

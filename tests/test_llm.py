@@ -1,5 +1,7 @@
 """The layer-by-layer LM runner: equal to transformers' forward, and in-LLM pruning (FastV, SparseVLM, PDrop, DART)."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -9,6 +11,7 @@ from models import build_backend
 from models.llm import LayerwiseLM, hidden_at
 from pruners import build_pruner
 from pruners.dart import dart_select
+from pruners.dycoke import dycoke_kv_select
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +94,39 @@ def test_dart_equals_its_selection_on_layer_k_minus_1_keys_and_normed_states(lm,
     torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
     assert kept.numel() == pruner.visual_counts(48, num_frames=2)[0] == 12
     assert [cache.get_seq_length(i) for i in range(4)] == [past + 60] * 2 + [past + 24] * 2
+
+
+def test_dycoke_decode_steps_attend_to_the_visual_keys_their_previous_layers_attention_selects(lm):
+    emb, steps = torch.randn(1, 40, 32), torch.randn(1, 2, 32)
+    visual = torch.arange(5, 30)
+    pruner = build_pruner("dycoke", ratio=0.9, kv_layer=2, kv_ratio=0.6, kv_threshold=1.0)
+    seen, select = [], pruner.decode_select
+    pruner.decode_select = lambda a: seen.append((a, select(a))) or seen[-1][1]
+    run, cache = LayerwiseLM(lm), DynamicCache()
+    run.forward(emb, cache, pruner, visual)  # prefill: every token (DyCoke's stage 1 is before the LLM)
+    got = [run.forward(steps[:, i : i + 1], cache, pruner) for i in range(2)]
+    with torch.no_grad():
+        ref_cache = DynamicCache()
+        lm(inputs_embeds=emb, past_key_values=ref_cache, use_cache=True)
+        for i in range(2):
+            full = copy.deepcopy(ref_cache)
+            out = lm(inputs_embeds=steps[:, i : i + 1], past_key_values=full, output_attentions=True, use_cache=True)
+            att = out.attentions[1][0, :, 0, visual].mean(dim=0)  # layer kv_layer - 1, over the prefill's visual keys
+            torch.testing.assert_close(seen[i][0], att, rtol=1e-5, atol=1e-6)
+            kept = dycoke_kv_select(att, None if i == 0 else seen[0][0], 0.6, 1.0)
+            assert seen[i][1].tolist() == kept.tolist() and kept.numel() == 10
+            drop = visual[~torch.isin(torch.arange(25), kept)]
+            keep = torch.ones(ref_cache.get_seq_length(0), dtype=torch.bool)
+            keep[drop] = False
+            pruned = copy.deepcopy(ref_cache)
+            for idx in (2, 3):  # the layers from kv_layer on see only the selected visual keys
+                pruned.layers[idx].keys = pruned.layers[idx].keys[:, :, keep]
+                pruned.layers[idx].values = pruned.layers[idx].values[:, :, keep]
+            pos = torch.tensor([[40 + i]])
+            want = lm(inputs_embeds=steps[:, i : i + 1], past_key_values=pruned, position_ids=pos).logits[:, -1]
+            torch.testing.assert_close(got[i], want, rtol=1e-5, atol=1e-5)
+            ref_cache = full  # the cache keeps every entry
+    assert [cache.get_seq_length(i) for i in range(4)] == [42] * 4
 
 
 def test_sparsevlm_prunes_in_stages_and_decodes(lm):

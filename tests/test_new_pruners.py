@@ -166,6 +166,22 @@ def test_cdpruner_in_streamvln_selects_projected_tokens_by_the_instruction():
     assert m.last_call.kept_current == want.tolist()
 
 
+@pytest.mark.parametrize("backend", ["streamvln", "navila"])
+def test_dycoke_selects_the_visual_kv_at_every_decode_step_of_both_backends(backend):
+    kw = dict(window=4, max_new_tokens=3, stop_bias=-1e4) if backend == "streamvln" else dict(max_new_tokens=3)
+    pruner = build_pruner("dycoke", ratio=0.8, kv_layer=2, kv_threshold=1.0)
+    calls, select = [], pruner.decode_select
+    pruner.decode_select = lambda a: calls.append(a.numel()) or select(a)
+    m = build_backend(backend, preset="tiny", seed=1, pruner=pruner, **kw)
+    m.reset("Walk past the table and stop at the door.")
+    m.act(rgb(1)[0])
+    visual = len(m.last_call.kept_current) + len(m.last_call.kept_history or [])
+    steps = 2 if backend == "streamvln" else 3  # 3 new tokens after the prefill (NaVILA also feeds the last one)
+    assert calls == [visual] * steps
+    with pytest.raises(ValueError, match="kv_layer"):
+        build_backend(backend, preset="tiny", pruner=build_pruner("dycoke", kv_layer=9))
+
+
 def test_a_pooler_importance_is_refused_by_towers_without_a_head():
     for backend in ("streamvln", "navila"):
         m = build_backend(backend, preset="tiny", seed=0)
