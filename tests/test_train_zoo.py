@@ -509,7 +509,7 @@ def test_keep_best_saves_the_best_held_out_rounds_weights(tmp_path, monkeypatch,
     monkeypatch.setattr(
         tz.StreamVLN,
         "save_pretrained",
-        lambda model, out: saved.append({k: v.clone() for k, v in model.state_dict().items()}),
+        lambda model, out, **kw: saved.append({k: v.clone() for k, v in model.state_dict().items()}),
     )
     cfg = _short_run_config(keep=keep)
     report = tz.train(cfg, tmp_path)
