@@ -32,6 +32,7 @@ def test_the_runs_are_unpruned_then_every_pruner_at_every_ratio_into_named_folde
         in steps["efficiency"]
     )
     assert {"pruner_args.sparsevlm.layers=[0,1]", "+pruner_args.pdrop.renumber=false"} <= set(steps["efficiency"])
+    assert "+pruner_args.dycoke.kv_layer=2" in steps["efficiency"]  # DyCoke's decode-time selection: from layer 2
 
 
 def test_the_experiment_gives_the_in_llm_pruners_the_zoo_agents_layers():
