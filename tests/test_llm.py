@@ -8,6 +8,7 @@ import torch
 from transformers import DynamicCache, Qwen2Config, Qwen2ForCausalLM
 
 from models import build_backend
+from models.compat import cache_argument
 from models.llm import LayerwiseLM, hidden_at
 from pruners import build_pruner
 from pruners.dart import dart_select
@@ -122,8 +123,11 @@ def test_dycoke_decode_steps_attend_to_the_visual_keys_their_previous_layers_att
             for idx in (2, 3):  # the layers from kv_layer on see only the selected visual keys
                 pruned.layers[idx].keys = pruned.layers[idx].keys[:, :, keep]
                 pruned.layers[idx].values = pruned.layers[idx].values[:, :, keep]
-            pos = torch.tensor([[40 + i]])
-            want = lm(inputs_embeds=steps[:, i : i + 1], past_key_values=pruned, position_ids=pos).logits[:, -1]
+            pos, h = torch.tensor([[40 + i]]), steps[:, i : i + 1]
+            for layer in lm.model.layers:  # one query, no mask: each layer attends to all keys its cache holds
+                kw = {cache_argument(type(layer)): pruned}
+                h = layer(h, position_ids=pos, position_embeddings=lm.model.rotary_emb(h, pos), use_cache=True, **kw)
+            want = lm.lm_head(lm.model.norm(h[:, -1]))
             torch.testing.assert_close(got[i], want, rtol=1e-5, atol=1e-5)
             ref_cache = full  # the cache keeps every entry
     assert [cache.get_seq_length(i) for i in range(4)] == [42] * 4
