@@ -42,6 +42,25 @@ def check_k(k: object, n: int, name: str = "k") -> int:
     return k
 
 
+def check_int(name: str, value: object, low: int, high: int | None = None) -> int:
+    """Check that `value` is an int in [low, high] (no upper bound when `high` is None)."""
+    rng = f"in [{low}, {high}]" if high is not None else f">= {low}"
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{name} must be an int {rng}, got {value!r}")
+    if value < low or (high is not None and value > high):
+        raise ValueError(f"{name} must be {rng}, got {value}")
+    return value
+
+
+def check_real(name: str, value: object, low: float, high: float, low_open: bool = False) -> float:
+    """Check that `value` is a real number in [low, high] (`(low, high]` with `low_open`)."""
+    ok = not isinstance(value, bool) and isinstance(value, (int, float))
+    ok = ok and (low < value if low_open else low <= value) and value <= high
+    if not ok:
+        raise ValueError(f"{name} must be a number in {'(' if low_open else '['}{low:g}, {high:g}], got {value!r}")
+    return float(value)
+
+
 def check_fraction(name: str, value: object, low_open: bool = False, high_open: bool = False) -> float:
     """Check that `value` is a real number in [0, 1] (ends excluded where asked)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):

@@ -5,25 +5,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._common import check_tensor, compute_dtype, cosine, topk_lowest_index
+from ._common import check_int, check_tensor, compute_dtype, cosine, topk_lowest_index
 from .base import LLMPruner
 from .registry import register_pruner
 from .types import LLMPrune
 
 
-def _check_int(name: str, value: object, low: int, high: int | None = None) -> int:
-    """Check that `value` is an int in [low, high] (no upper bound when `high` is None)."""
-    rng = f"in [{low}, {high}]" if high is not None else f">= {low}"
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ValueError(f"{name} must be an int {rng}, got {value!r}")
-    if value < low or (high is not None and value > high):
-        raise ValueError(f"{name} must be {rng}, got {value}")
-    return value
-
-
 def _check_pivots(pivot_image: object, pivot_text: object) -> tuple[int, int]:
-    pivot_image = _check_int("pivot_image", pivot_image, 0)
-    pivot_text = _check_int("pivot_text", pivot_text, 0)
+    pivot_image = check_int("pivot_image", pivot_image, 0)
+    pivot_text = check_int("pivot_text", pivot_text, 0)
     if pivot_image + pivot_text < 1:
         raise ValueError(f"pivot_image + pivot_text must be >= 1, got {pivot_image} + {pivot_text}")
     return pivot_image, pivot_text
@@ -38,7 +28,7 @@ def dart_token_topk(keep: int, pivot_image: int = 4, pivot_text: int = 4) -> int
     the image pivots are kept).
     """
     pivot_image, pivot_text = _check_pivots(pivot_image, pivot_text)
-    return _check_int("keep", keep, 1) // (pivot_image + pivot_text)
+    return check_int("keep", keep, 1) // (pivot_image + pivot_text)
 
 
 def dart_select(
@@ -85,8 +75,8 @@ def dart_select(
             f"and {tuple(keys.shape)}"
         )
     length = hidden.shape[0]
-    image_start = _check_int("image_start", image_start, 0, length - 1)
-    image_len = _check_int("image_len", image_len, 1, length - image_start)
+    image_start = check_int("image_start", image_start, 0, length - 1)
+    image_len = check_int("image_len", image_len, 1, length - image_start)
     pivot_image, pivot_text = _check_pivots(pivot_image, pivot_text)
     text_start = image_start + image_len
     if pivot_image > image_len:
@@ -95,7 +85,7 @@ def dart_select(
         raise ValueError(
             f"pivot_text must be in [0, {length - text_start}] (the text positions after the image), got {pivot_text}"
         )
-    token_topk = _check_int("token_topk", token_topk, 0)
+    token_topk = check_int("token_topk", token_topk, 0)
     pool, need = image_len - pivot_image, (pivot_image + pivot_text) * token_topk
     if pool < need:
         raise ValueError(
@@ -132,7 +122,7 @@ class DARTPruner(LLMPruner):
 
     def __init__(self, layer: int = 1, pivot_image: int = 4, pivot_text: int = 4, **kwargs):
         super().__init__(**kwargs)
-        self.llm_layers = (_check_int("layer", layer, 0),)
+        self.llm_layers = (check_int("layer", layer, 0),)
         self.pivot_image, self.pivot_text = _check_pivots(pivot_image, pivot_text)
 
     def _counts(self, visual_tokens: int, budget: int) -> tuple[int, int]:

@@ -10,6 +10,7 @@ from torch import Tensor
 
 from ._common import (
     check_fraction,
+    check_int,
     check_tensor,
     compute_dtype,
     gather_tokens,
@@ -22,16 +23,6 @@ from .base import ClipPruner
 from .registry import register_pruner
 
 DENSITY_NEIGHBOURS = 4  # the density averages the squared distances to the 4 nearest tokens, self included
-
-
-def _check_int(name: str, value: object, low: int, high: int | None = None) -> int:
-    """Check that `value` is an int in [low, high] (no upper bound when `high` is None)."""
-    rng = f"in [{low}, {high}]" if high is not None else f">= {low}"
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ValueError(f"{name} must be an int {rng}, got {value!r}")
-    if value < low or (high is not None and value > high):
-        raise ValueError(f"{name} must be {rng}, got {value}")
-    return value
 
 
 def _check_inputs(hidden: object, attention: object, global_features: object, density_noise: object) -> None:
@@ -165,11 +156,11 @@ def fastvid_select(
     _check_inputs(hidden, attention, global_features, density_noise)
     t, n, d = hidden.shape
     retention_ratio = check_fraction("retention_ratio", retention_ratio, low_open=True)
-    dyseg_c = _check_int("dyseg_c", dyseg_c, 1, t)
+    dyseg_c = check_int("dyseg_c", dyseg_c, 1, t)
     if isinstance(dyseg_tau, bool) or not isinstance(dyseg_tau, (int, float)) or not math.isfinite(dyseg_tau):
         raise ValueError(f"dyseg_tau must be a finite real number (a cosine threshold), got {dyseg_tau!r}")
     stprune_d = check_fraction("stprune_d", stprune_d)
-    dtm_p = _check_int("dtm_p", dtm_p, 1)
+    dtm_p = check_int("dtm_p", dtm_p, 1)
     dtm_beta = check_fraction("dtm_beta", dtm_beta)
     r = int(n * retention_ratio)
     if r < 1:
@@ -241,7 +232,7 @@ class FastVIDPruner(ClipPruner):
         **kwargs,
     ):
         super().__init__(**kwargs)
-        self.dyseg_c = _check_int("dyseg_c", dyseg_c, 1)
+        self.dyseg_c = check_int("dyseg_c", dyseg_c, 1)
         self.options = dict(dyseg_tau=dyseg_tau, stprune_d=stprune_d, dtm_p=dtm_p, dtm_beta=dtm_beta)
         fastvid_select(
             torch.zeros(1, 2, 1), torch.zeros(1, 2), torch.zeros(1, 1), 0.5, 1, **self.options

@@ -9,6 +9,8 @@ from torch import Tensor
 
 from ._common import (
     check_features_and_scores,
+    check_int,
+    check_real,
     check_tensor,
     compute_dtype,
     gather_tokens,
@@ -18,14 +20,8 @@ from ._common import (
     unit_cosine,
 )
 from .base import ClipPruner, sort_kept
-from .prunevid import _check_noise, _check_real, _dpc_centers
+from .prunevid import _check_noise, _dpc_centers
 from .registry import register_pruner
-
-
-def _check_int(name: str, value: object, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
-    return value
 
 
 def _static_windows(above: Tensor, max_window_size: int) -> tuple[list[tuple[int, int]], int]:
@@ -113,12 +109,12 @@ def holitom_select(
     if features.dim() != 3:
         raise ValueError(f"features must have shape (T, N, D) (exactly 3 dims), got shape {tuple(features.shape)}")
     t, n, dim = features.shape
-    retain_ratio = _check_real("retain_ratio", retain_ratio, 0.0, 1.0, low_open=True)
-    tau = _check_real("tau", tau, -1.0, 1.0)
-    beta = _check_real("beta", beta, 0.0, 1.0)
-    d = _check_real("d", d, 0.0, 1.0)
-    k = _check_int("k", k, 1)
-    max_window_size = _check_int("max_window_size", max_window_size, 1)
+    retain_ratio = check_real("retain_ratio", retain_ratio, 0.0, 1.0, low_open=True)
+    tau = check_real("tau", tau, -1.0, 1.0)
+    beta = check_real("beta", beta, 0.0, 1.0)
+    d = check_real("d", d, 0.0, 1.0)
+    k = check_int("k", k, 1)
+    max_window_size = check_int("max_window_size", max_window_size, 1)
     dt, dev = compute_dtype(features, attention), features.device
     x, attn = features.to(dt), attention.to(dt)
     noise = _check_noise("noise", noise, (t, n), dt, dev)
@@ -186,7 +182,7 @@ def holitom_llm_merge(hidden: Tensor, attention: Tensor, r: float = 0.5) -> tupl
     if attention.shape != hidden.shape[:1]:
         raise ValueError(f"attention must have shape (V,) = {tuple(hidden.shape[:1])}, got {tuple(attention.shape)}")
     v = hidden.shape[0]
-    r = _check_real("r", r, 0.0, 1.0)
+    r = check_real("r", r, 0.0, 1.0)
     keep = round(v * (1 - r))
     if keep < 1:
         raise ValueError(f"r must keep round(V * (1 - r)) >= 1 of V = {v} tokens, got r = {r}")

@@ -7,7 +7,15 @@ import math
 import torch
 from torch import Tensor
 
-from ._common import check_tensor, compute_dtype, gather_tokens, normalize, topk_lowest_index, unit_cosine
+from ._common import (
+    check_real,
+    check_tensor,
+    compute_dtype,
+    gather_tokens,
+    normalize,
+    topk_lowest_index,
+    unit_cosine,
+)
 from .base import ClipPruner, sort_kept
 from .registry import register_pruner
 
@@ -19,12 +27,6 @@ def _check_pair(name: str, value: object) -> tuple[int, int]:
     if not ok:
         raise ValueError(f"{name} must be a pair of positive ints (rows, cols), got {value!r}")
     return int(value[0]), int(value[1])
-
-
-def _check_real(name: str, value: object, low: float, high: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
-        raise ValueError(f"{name} must be a number in [{low:g}, {high:g}], got {value!r}")
-    return float(value)
 
 
 def _window_layout(n: int, grid: object, window: object) -> tuple[int, int, int, int]:
@@ -79,7 +81,7 @@ def mustdrop_spatial_merge(
     check_tensor("features", features, 2, "(..., N, D)")
     n, d = features.shape[-2:]
     h, w, ws_h, ws_w = _window_layout(n, grid, window)
-    threshold = _check_real("threshold", threshold, -1.0, 1.0)
+    threshold = check_real("threshold", threshold, -1.0, 1.0)
     m, n_win = ws_h * ws_w, n // (ws_h * ws_w)
     if keep is not None:
         low = n - n_win * (m - 1)
@@ -132,7 +134,7 @@ def mustdrop_key_set(cls_attention: Tensor, keep_rate: float = 0.08) -> Tensor:
     float64 input); ties are broken by position. LightCompress has no key set.
     """
     check_tensor("cls_attention", cls_attention, 2, "(..., H, N)")
-    keep_rate = _check_real("keep_rate", keep_rate, 0.0, 1.0)
+    keep_rate = check_real("keep_rate", keep_rate, 0.0, 1.0)
     if keep_rate == 0.0:
         raise ValueError("keep_rate must be a number in (0, 1], got 0.0")
     n = cls_attention.shape[-1]
@@ -179,8 +181,8 @@ def mustdrop_prefill_select(
         raise ValueError(f"key_set must be a 1-D integer tensor of positions in [0, {v}), got {shape}")
     if key_set.numel() and not (0 <= int(key_set.min()) and int(key_set.max()) < v):
         raise ValueError(f"key_set positions must be in [0, {v}) (the visual tokens), got {key_set.tolist()}")
-    global_thr = _check_real("global_thr", global_thr, 0.0, math.inf)
-    individual_thr = _check_real("individual_thr", individual_thr, 0.0, math.inf)
+    global_thr = check_real("global_thr", global_thr, 0.0, math.inf)
+    individual_thr = check_real("individual_thr", individual_thr, 0.0, math.inf)
     heads = attention.to(compute_dtype(attention)).unbind(dim=0)
     a = sum(heads) / len(heads)  # (T, V)
     total = a.sum(dim=0)  # (V,)
@@ -206,7 +208,7 @@ class MustDropPruner(ClipPruner):
         if window != "auto":
             window = _check_pair("window", tuple(window) if isinstance(window, list) else window)
         self.window = window
-        self.threshold = _check_real("threshold", threshold, -1.0, 1.0)
+        self.threshold = check_real("threshold", threshold, -1.0, 1.0)
 
     def clip(self, frames, attention, global_token, k, grid):
         f, n, _ = frames.shape

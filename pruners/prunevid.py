@@ -7,19 +7,11 @@ import math
 import torch
 from torch import Tensor
 
-from ._common import check_tensor, compute_dtype, normalize, snap_, topk_lowest_index
+from ._common import check_real, check_tensor, compute_dtype, normalize, snap_, topk_lowest_index
 from .base import ClipPruner, sort_kept
 from .registry import register_pruner
 
 MIN_CLUSTER_TOKENS = 15  # upstream clusters a token set only when it holds more than 14 tokens
-
-
-def _check_real(name: str, value: object, low: float, high: float, low_open: bool = False) -> float:
-    ok = not isinstance(value, bool) and isinstance(value, (int, float))
-    ok = ok and (low < value if low_open else low <= value) and value <= high
-    if not ok:
-        raise ValueError(f"{name} must be a number in {'(' if low_open else '['}{low:g}, {high:g}], got {value!r}")
-    return float(value)
 
 
 def _check_noise(name: str, noise: object, shape: tuple[int, ...], dt: torch.dtype, device: torch.device) -> Tensor:
@@ -181,14 +173,14 @@ def prunevid_select(
     if features.dim() != 3:
         raise ValueError(f"features must have shape (T, N, D) (exactly 3 dims), got shape {tuple(features.shape)}")
     t, n, d = features.shape
-    temporal_segment_ratio = _check_real("temporal_segment_ratio", temporal_segment_ratio, 0.0, 1.0, low_open=True)
+    temporal_segment_ratio = check_real("temporal_segment_ratio", temporal_segment_ratio, 0.0, 1.0, low_open=True)
     n_seg = int(t * temporal_segment_ratio)
     if n_seg < 1:
         raise ValueError(
             f"temporal_segment_ratio must give int(T * ratio) >= 1 temporal clusters, got {temporal_segment_ratio} with T = {t}"
         )
-    tau = _check_real("tau", tau, -1.0, 1.0)
-    cluster_ratio = _check_real("cluster_ratio", cluster_ratio, 1.0 / MIN_CLUSTER_TOKENS, 1.0)
+    tau = check_real("tau", tau, -1.0, 1.0)
+    cluster_ratio = check_real("cluster_ratio", cluster_ratio, 1.0 / MIN_CLUSTER_TOKENS, 1.0)
     if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= min(t, MIN_CLUSTER_TOKENS):
         raise ValueError(f"k must be an int in [1, {min(t, MIN_CLUSTER_TOKENS)}] (T = {t}, upstream uses 7), got {k!r}")
     spatial_k = k if spatial_k is None else spatial_k
@@ -259,7 +251,7 @@ def prunevid_llm_select(attention: Tensor, segments: Tensor, alpha: float = 0.4)
             f"segments must hold rows (W >= 1, static >= 0, dynamic divisible by W) whose static + dynamic "
             f"sum to V = {v}, got {rows}"
         )
-    alpha = _check_real("alpha", alpha, 0.0, 1.0)
+    alpha = check_real("alpha", alpha, 0.0, 1.0)
     score = attention.to(compute_dtype(attention)).amax(dim=(0, 1))  # (V,)
     kept, start = [], 0
     for w, s, dyn in rows:
@@ -286,8 +278,8 @@ class PruneVidPruner(ClipPruner):
 
     def __init__(self, temporal_segment_ratio: float = 0.25, tau: float = 0.8, k: int = 7, **kwargs):
         super().__init__(**kwargs)
-        self.temporal_segment_ratio = _check_real("temporal_segment_ratio", temporal_segment_ratio, 0.0, 1.0, True)
-        self.tau = _check_real("tau", tau, -1.0, 1.0)
+        self.temporal_segment_ratio = check_real("temporal_segment_ratio", temporal_segment_ratio, 0.0, 1.0, True)
+        self.tau = check_real("tau", tau, -1.0, 1.0)
         if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 15:
             raise ValueError(f"k must be an int in [1, 15], got {k!r}")
         self.k = k

@@ -194,3 +194,12 @@ def tome(f: np.ndarray, k: int):
         roots = [roots[a[i]] for i in order[r:]] + [roots[j] for j in b]
     by_root = sorted(range(len(roots)), key=lambda g: roots[g])
     return [roots[g] for g in by_root], np.stack([f[groups[g]].mean(axis=0) for g in by_root])
+
+
+def vector_cos(a: np.ndarray, b: np.ndarray) -> float:
+    """Cosine of two vectors by plain sums; 0 when either is zero; within 64 ulps of 1 counts as 1."""
+    na, nb = math.sqrt(float(np.dot(a, a))), math.sqrt(float(np.dot(b, b)))
+    if na == 0.0 or nb == 0.0:
+        return 0.0
+    c = float(np.dot(a, b)) / (na * nb)
+    return 1.0 if c >= 1.0 - 64 * np.finfo(np.float64).eps else c

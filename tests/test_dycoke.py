@@ -1,23 +1,11 @@
 """DyCoke's temporal merging and KV-cache selection against float64 references written from the contract."""
 
-import math
-
 import numpy as np
 import pytest
 import torch
+from references import vector_cos
 
 from pruners.dycoke import dycoke_kv_select, dycoke_ttm
-
-EPS = np.finfo(np.float64).eps
-
-
-def ref_cos(a, b):
-    """Cosine of two numpy vectors; 0 when either is zero; within 64 ulps of 1 counts as 1."""
-    na, nb = math.sqrt(float(np.dot(a, a))), math.sqrt(float(np.dot(b, b)))
-    if na == 0.0 or nb == 0.0:
-        return 0.0
-    c = float(np.dot(a, b)) / (na * nb)
-    return 1.0 if c >= 1.0 - 64 * EPS else c
 
 
 def ref_ttm(x, merging_ratio=0.7, keep=None):
@@ -27,7 +15,7 @@ def ref_ttm(x, merging_ratio=0.7, keep=None):
         keep = int((1 - merging_ratio) * n)
 
     def prune(frame, reference):
-        c = [ref_cos(x[frame, j], x[reference, j]) for j in range(n)]
+        c = [vector_cos(x[frame, j], x[reference, j]) for j in range(n)]
         return sorted(range(n), key=lambda j: (c[j], j))[:keep]
 
     tokens = {f: list(range(n)) for f in range(t - t % 2)}
@@ -39,7 +27,7 @@ def ref_ttm(x, merging_ratio=0.7, keep=None):
 
 
 def ref_kv(a, prev, ratio=0.8, threshold=0.9):
-    if prev is not None and ref_cos(a, prev) >= threshold:
+    if prev is not None and vector_cos(a, prev) >= threshold:
         return None
     k = int(len(a) * (1 - ratio))
     order = sorted(range(len(a)), key=lambda i: (-float(a[i]), i))
@@ -203,7 +191,7 @@ def test_kv_reuses_selection_at_or_above_threshold(gen):
     assert dycoke_kv_select(a, a.clone()) is None
     assert dycoke_kv_select(a, 3 * a, threshold=1.0) is None  # cosine exactly 1
     near = a + 1e-3 * torch.rand(729, generator=gen, dtype=torch.float64)
-    assert ref_cos(a.numpy(), near.numpy()) >= 0.9 and dycoke_kv_select(a, near) is None
+    assert vector_cos(a.numpy(), near.numpy()) >= 0.9 and dycoke_kv_select(a, near) is None
 
 
 def test_kv_exactly_at_threshold():
@@ -217,7 +205,7 @@ def test_kv_exactly_at_threshold():
 def test_kv_below_threshold_returns_topk(gen):
     a = torch.rand(2766, generator=gen, dtype=torch.float64)
     b = torch.rand(2766, generator=gen, dtype=torch.float64)
-    assert ref_cos(a.numpy(), b.numpy()) < 0.9
+    assert vector_cos(a.numpy(), b.numpy()) < 0.9
     got = dycoke_kv_select(a, b)
     assert got is not None and got.tolist() == ref_kv(a.numpy(), b.numpy())
     assert got.tolist() == sorted(torch.topk(a, 553).indices.tolist())

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from references import vector_cos
 
 from pruners.fastvid import fastvid_select
 
@@ -14,19 +15,10 @@ EPS = np.finfo(np.float64).eps
 # --- reference (numpy, float64, loops; written from DESIGN.md, not from pruners/fastvid.py) ------
 
 
-def ref_cos(a, b):
-    """Cosine of two numpy vectors; 0 when either is zero; within 64 ulps of 1 counts as 1."""
-    na, nb = math.sqrt(float(np.dot(a, a))), math.sqrt(float(np.dot(b, b)))
-    if na == 0.0 or nb == 0.0:
-        return 0.0
-    c = float(np.dot(a, b)) / (na * nb)
-    return 1.0 if c >= 1.0 - 64 * EPS else c
-
-
 def ref_segments(g, c, tau):
     """Lists of frames per segment: cuts after the c - 1 smallest s_t (ties lowest t) and every s_t < tau."""
     t = len(g)
-    s = [ref_cos(g[i], g[i + 1]) for i in range(t - 1)]
+    s = [vector_cos(g[i], g[i + 1]) for i in range(t - 1)]
     cuts = set(sorted(range(t - 1), key=lambda i: (s[i], i))[: c - 1]) | {i for i in range(t - 1) if s[i] < tau}
     segments, start = [], 0
     for f in range(t):
@@ -56,7 +48,7 @@ def ref_merge(anchors, sources, beta):
     a = np.array(anchors)  # (k, D)
     na = np.sqrt((a * a).sum(axis=1))
     k = len(anchors)
-    first = [next(i for i in range(k) if i == j or ref_cos(a[i], a[j]) == 1.0) for j in range(k)]
+    first = [next(i for i in range(k) if i == j or vector_cos(a[i], a[j]) == 1.0) for j in range(k)]
     joined = [[] for _ in anchors]
     for x in sources:
         nx = math.sqrt(float((x * x).sum()))

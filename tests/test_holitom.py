@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from references import vector_cos
 
 from pruners.holitom import holitom_llm_merge, holitom_select
 
@@ -20,14 +21,6 @@ EPS = np.finfo(np.float64).eps
 
 
 # ---- references: numpy, float64, plain loops -------------------------------------------------------
-
-
-def ref_cos(a, b):
-    na, nb = math.sqrt(float(a @ a)), math.sqrt(float(b @ b))
-    if na == 0.0 or nb == 0.0:
-        return 0.0
-    c = float(a @ b) / (na * nb)
-    return 1.0 if c >= 1.0 - 64 * EPS else c
 
 
 def ref_windows(above, t, max_window_size):
@@ -108,7 +101,7 @@ def ref_holitom(f, a, retain_ratio=0.2, tau=0.65, beta=0.6, d=0.0, k=7, max_wind
     """f (T, N, D), a (T, N) -> (flat kept indices, tokens (K, D), windows)."""
     t, n, dim = f.shape
     noise = np.zeros((t, n)) if noise is None else noise
-    above = [[ref_cos(f[s, i], f[s + 1, i]) > tau for i in range(n)] for s in range(t - 1)]
+    above = [[vector_cos(f[s, i], f[s + 1, i]) > tau for i in range(n)] for s in range(t - 1)]
     windows, saved = ref_windows(above, t, max_window_size)
     total = t * n
     r = min(retain_ratio / ((total - saved) / total), 1)
@@ -145,7 +138,7 @@ def ref_llm(h, a, r=0.5):
     v = h.shape[0]
     keep = round(v * (1 - r))
     top = sorted(range(v), key=lambda i: (-a[i], i))[:keep]
-    first = [next(j for j in range(keep) if j == i or ref_cos(h[top[j]], h[top[i]]) == 1.0) for i in range(keep)]
+    first = [next(j for j in range(keep) if j == i or vector_cos(h[top[j]], h[top[i]]) == 1.0) for i in range(keep)]
     kept_states = h[top]
     kept_norms = np.sqrt((kept_states * kept_states).sum(axis=1))
     out = h.copy()

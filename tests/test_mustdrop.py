@@ -5,22 +5,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from references import vector_cos
 
 from pruners.mustdrop import mustdrop_key_set, mustdrop_prefill_select, mustdrop_spatial_merge
 
-EPS = np.finfo(np.float64).eps
-
-
 # ---- references: numpy, float64, plain loops, written from docs/contracts_video_methods.md ----
-
-
-def ref_cos(a, b):
-    """Cosine of two vectors; 0 when either is zero; within 64 ulps of 1 counts as 1."""
-    na, nb = math.sqrt(float(a @ a)), math.sqrt(float(b @ b))
-    if na == 0.0 or nb == 0.0:
-        return 0.0
-    c = float(a @ b) / (na * nb)
-    return 1.0 if c >= 1.0 - 64 * EPS else c
 
 
 def ref_windows(h, w, ws_h, ws_w):
@@ -36,7 +25,7 @@ def ref_scores(x, wins):
     m = len(wins[0])
     scores = []
     for slots in wins:
-        pairs = [ref_cos(x[i], x[j]) for i in slots for j in slots if i != j]
+        pairs = [vector_cos(x[i], x[j]) for i in slots for j in slots if i != j]
         scores.append(math.fsum(pairs) / (m * (m - 1)))
     return scores
 

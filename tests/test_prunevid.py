@@ -5,21 +5,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from references import vector_cos
 
 from pruners.prunevid import prunevid_llm_select, prunevid_select
 
-EPS = np.finfo(np.float64).eps
-
-
 # ---- references: numpy, float64, plain loops, written from docs/contracts_video_methods.md ----
-
-
-def ref_cos(a, b):
-    na, nb = math.sqrt(float(a @ a)), math.sqrt(float(b @ b))
-    if na == 0.0 or nb == 0.0:
-        return 0.0
-    c = float(a @ b) / (na * nb)
-    return 1.0 if c >= 1.0 - 64 * EPS else c
 
 
 def ref_dpc(x, num, k, noise):
@@ -124,7 +114,7 @@ def ref_prunevid(f, seg_ratio=0.25, tau=0.8, ratio=0.5, k=7, t_noise=None, s_noi
         static = []
         for i in range(n):
             if w > 1:
-                total = sum(ref_cos(f[a, i], f[b, i]) for a in range(s, s + w) for b in range(s, s + w))
+                total = sum(vector_cos(f[a, i], f[b, i]) for a in range(s, s + w) for b in range(s, s + w))
                 if (total - w) / (w * (w - 1)) > tau:
                     static.append(i)
         dynamic = [i for i in range(n) if i not in set(static)]
