@@ -15,7 +15,7 @@ from torch import Tensor, nn
 from transformers import DynamicCache
 from transformers.models.llama.modeling_llama import rotate_half
 
-from pruners import LLMPruner
+from pruners import LLMPruner, Pruner
 
 from .compat import cache_argument
 
@@ -140,13 +140,15 @@ class LayerwiseLM:
         self,
         embeds: Tensor,
         cache: DynamicCache,
-        pruner: LLMPruner | None = None,
+        pruner: Pruner | None = None,
         visual_index: Tensor | None = None,
         num_frames: int = 1,
         positions: Tensor | None = None,
     ) -> Tensor:
         """Prefill (or decode, for one token) `embeds` `(1, L, H)`, appending to `cache`; with an
-        in-LLM pruner and `visual_index` `(V,)` the visual tokens are pruned after its layers.
+        in-LLM pruner and `visual_index` `(V,)` the visual tokens are pruned after its layers; with a
+        pruner's `decode_layer`, each decode step's layers from it attend to the visual keys of the last
+        prefill that its `decode_select` keeps.
         `positions` `(L,)`: increasing offsets of the tokens from the window's next position (default
         `0..L-1`; gaps where pruned tokens would have been); the next call starts after the last.
         Returns the next-token logits `(1, vocab)` of the last position."""

@@ -465,8 +465,8 @@ class StreamVLN(Backend):
 
     def set_pruner(self, pruner: Pruner) -> None:
         """Use `pruner` from the next call on (weights and caches are untouched)."""
-        if isinstance(pruner, LLMPruner) and not self.kv_cache:
-            raise ValueError(f"in-LLM pruner {pruner.name!r} needs kv_cache: true (it prunes each call's prefill)")
+        if (isinstance(pruner, LLMPruner) or pruner.decode_layer is not None) and not self.kv_cache:
+            raise ValueError(f"in-LLM pruner {pruner.name!r} needs kv_cache: true (it prunes inside the LM's calls)")
         super().set_pruner(pruner)
 
     # -- episode state -------------------------------------------------------------------------

@@ -83,6 +83,9 @@ def test_registry_and_bad_input():
         resize_frame(np.zeros((4, 4)), 384)
     with pytest.raises(ValueError, match="needs kv_cache: true"):
         build_backend("streamvln", pruner=build_pruner("fastv"), kv_cache=False)
+    with pytest.raises(ValueError, match="'dycoke' needs kv_cache: true"):  # its decode-time KV selection
+        build_backend("streamvln", pruner=build_pruner("dycoke", kv_layer=2), kv_cache=False)
+    build_backend("streamvln", pruner=build_pruner("dycoke", kv_prune=False), kv_cache=False)  # stage 1 alone
 
 
 def test_tower_attention_matches_eager_attention():
