@@ -93,6 +93,7 @@ def make_pruner(name: str, ratio: float, seed: int = 0):
             f"pruner {name!r} prunes inside the LLM, so it has no per-frame selection to draw; "
             f"vision-side pruners: {', '.join(drawable)}"
         )
+    pruner.decode_layer = None  # only the selection before the LM is drawn or measured (DyCoke: its stage 1)
     return pruner
 
 
