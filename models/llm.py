@@ -1,9 +1,11 @@
 """Layer-by-layer prefill and decode of a transformers Qwen2 / Llama causal LM, so that in-LLM
-pruners (SparseVLM, FastV, PyramidDrop) can cut visual tokens after chosen decoder layers during prefill.
+pruners (SparseVLM, FastV, PyramidDrop, DART, the in-LLM stages of PruneVid, HoliTom and MustDrop) can cut
+visual tokens after chosen decoder layers during prefill.
 
 Every backend path runs through `LayerwiseLM`, so the unpruned and the pruned runs share one
 numerical path. Layers keep their own KV caches: after a pruning layer, later layers cache fewer
-tokens. Positions either stay the original ones (FastV) or are renumbered contiguously per layer
+tokens, and a pruner may cut earlier layers' entries of the prefill too (`LLMStage.cropped_layers`).
+Positions either stay the original ones (FastV) or are renumbered contiguously per layer
 from that layer's cache length (SparseVLM v1.5, whose decode uses each layer's cache length).
 `hidden_at` is the training-time forward that runs the last layer only at the rows a loss reads.
 """
@@ -15,7 +17,7 @@ from torch import Tensor, nn
 from transformers import DynamicCache
 from transformers.models.llama.modeling_llama import rotate_half
 
-from pruners import LLMPruner, Pruner
+from pruners import LLMStage, Pruner
 
 from .compat import cache_argument
 
@@ -23,7 +25,7 @@ from .compat import cache_argument
 def check_llm_pruner(pruner, depth: int) -> None:
     """An in-LLM pruner must prune after a layer that has layers after it; a decode-time selection must come
     before a layer of the LLM that has one before it."""
-    if isinstance(pruner, LLMPruner) and max(pruner.llm_layers) >= depth - 1:
+    if isinstance(pruner, LLMStage) and pruner.llm_layers and max(pruner.llm_layers) >= depth - 1:
         raise ValueError(
             f"pruner {pruner.name!r} prunes after decoder layers {pruner.llm_layers}, but the LLM has "
             f"{depth} layers (valid: 0..{depth - 2}); set its layers for this model"
@@ -113,6 +115,16 @@ class LayerwiseLM:
         cos, sin = self.model.rotary_emb(x, pos[:, rows])
         return _probabilities(_rotate(q, cos, sin), cache.layers[idx].keys, attn.scaling, rows, past)
 
+    def _unmasked_attention(self, layer: nn.Module, h_in: Tensor, rows: Tensor) -> Tensor:
+        """Attention probabilities `(1, H, T, L)` of the query rows `rows` over this prefill's L tokens from
+        layer's pre-RoPE queries and keys of its input `h_in` `(1, L, C)`, without the causal mask (PruneVid's)."""
+        attn = layer.self_attn
+        x = layer.input_layernorm(h_in)
+        q = attn.q_proj(x[:, rows]).view(1, rows.numel(), -1, attn.head_dim).transpose(1, 2)
+        k = attn.k_proj(x).view(1, x.shape[1], -1, attn.head_dim).transpose(1, 2)
+        k = _repeat_kv(k, q.shape[1] // k.shape[1])
+        return ((q @ k.transpose(-1, -2)).float() * attn.scaling).softmax(dim=-1)
+
     def _next_attention(
         self, idx: int, h: Tensor, cache: DynamicCache, pos: Tensor, rows: Tensor, renumber: bool
     ) -> Tensor:
@@ -162,10 +174,12 @@ class LayerwiseLM:
             self.decode_visual = cache.get_seq_length(0) + visual_index
             pruner.start_decode()
         decoding = decode_at is not None and n == 1 and self.decode_visual is not None
-        active = isinstance(pruner, LLMPruner) and visual_index is not None and n > 1
+        active = isinstance(pruner, LLMStage) and bool(pruner.llm_layers) and visual_index is not None and n > 1
         if active:
             pruner.prepare_llm(embeds, visual_index, num_frames)
             n_text = n - int(visual_index[-1]) - 1  # the text after the visual tokens is never pruned
+            ids = torch.arange(n, device=h.device)  # each token's place in this prefill's input (-1: inserted)
+            seen = {}  # layer -> (its cache length before this prefill, the ids it cached)
         renumber = pruner is not None and pruner.renumber_positions  # decode too: per-layer cache length
         rope, mask, key = None, None, None  # RoPE and the causal mask, shared by layers of one length and past
         previous_layer, previous_in = None, None  # the layer before this one and its input (decode-time selection)
@@ -188,9 +202,13 @@ class LayerwiseLM:
                 position_embeddings=rope,
             )
             previous_layer, previous_in = layer, h_in
+            if active:
+                seen[idx] = (past, ids)
             if active and idx in pruner.llm_layers:
                 rows = torch.arange(h.shape[1] - n_text, h.shape[1], device=h.device)
-                if pruner.attention_from == "keys":
+                if pruner.attention_from == "unmasked":
+                    out = pruner.prune_in_llm(idx, self._unmasked_attention(layer, h_in, rows), h, visual_index)
+                elif pruner.attention_from == "keys":
                     keys = cache.layers[idx].keys[:, :, past:]  # (B, H_kv, L, d) this prefill's, rotated
                     keys = keys.transpose(1, 2).flatten(2)  # (B, L, H_kv * d)
                     out = pruner.prune_with_keys(idx, keys, self.model.norm(h), h, visual_index)
@@ -200,7 +218,9 @@ class LayerwiseLM:
                     else:
                         attn = self._text_attention(layer, idx, h_in, cache, pos, rows, past)
                     out = pruner.prune_in_llm(idx, attn, h, visual_index)
-                h, pos, visual_index = _apply_prune(h, pos, visual_index, out.keep[0], out.extra, n_text)
+                h, pos, visual_index, ids = _apply_prune(h, pos, visual_index, out, n_text, ids)
+                for j in pruner.cropped_layers(idx):
+                    _crop(cache, j, *seen[j], ids)
                 key = None  # new positions
         return self.lm.lm_head(self.model.norm(h[:, -1]))
 
@@ -240,9 +260,18 @@ def hidden_at(lm: nn.Module, embeds: Tensor, positions: Tensor, rows: Tensor) ->
     return base.norm(h)
 
 
-def _apply_prune(h: Tensor, pos: Tensor, visual_index: Tensor, keep: Tensor, extra: Tensor | None, n_text: int):
-    """Keep the non-visual tokens and `visual_index[keep]`, in order; insert `extra` right before
-    the trailing `n_text` text tokens. Returns the new hidden states, positions and visual index."""
+def _crop(cache: DynamicCache, layer: int, past: int, cached: Tensor, ids: Tensor) -> None:
+    """Cut `layer`'s cache entries of this prefill (after its first `past`; input ids `cached`) to the ids in `ids`."""
+    entry = cache.layers[layer]
+    keep = torch.cat([torch.arange(past, device=ids.device), past + torch.isin(cached, ids).nonzero().squeeze(-1)])
+    entry.keys, entry.values = entry.keys[:, :, keep], entry.values[:, :, keep]
+
+
+def _apply_prune(h: Tensor, pos: Tensor, visual_index: Tensor, out, n_text: int, ids: Tensor):
+    """Keep the non-visual tokens and `visual_index[out.keep]`, in order (hidden states `out.tokens` for the
+    kept ones where given); insert `out.extra` right before the trailing `n_text` text tokens. Returns the new
+    hidden states, positions, visual index and input ids (-1 for inserted tokens)."""
+    keep, extra = out.keep[0], out.extra
     n = h.shape[1]
     mask = torch.ones(n, dtype=torch.bool, device=h.device)
     mask[visual_index] = False
@@ -251,8 +280,11 @@ def _apply_prune(h: Tensor, pos: Tensor, visual_index: Tensor, keep: Tensor, ext
     order = mask.nonzero().squeeze(-1)  # surviving positions, ascending
     is_visual = torch.zeros(n, dtype=torch.bool, device=h.device)
     is_visual[kept_visual] = True
-    new_h, new_pos = h[:, order], pos[:, order]
+    new_h, new_pos, new_ids = h[:, order], pos[:, order], ids[order]
     new_visual = is_visual[order].nonzero().squeeze(-1)
+    if out.tokens is not None:
+        new_h = new_h.clone()
+        new_h[:, new_visual] = out.tokens.to(new_h.dtype)
     if extra is not None and extra.shape[1]:
         at = new_h.shape[1] - n_text
         c = extra.shape[1]
@@ -260,4 +292,5 @@ def _apply_prune(h: Tensor, pos: Tensor, visual_index: Tensor, keep: Tensor, ext
         fill = new_pos[:, at - 1 : at].expand(-1, c)  # renumbered afterwards by the caller's next layer
         new_pos = torch.cat([new_pos[:, :at], fill, new_pos[:, at:]], dim=1)
         new_visual = torch.cat([new_visual, torch.arange(at, at + c, device=h.device)])
-    return new_h, new_pos, new_visual
+        new_ids = torch.cat([new_ids[:at], new_ids.new_full((c,), -1), new_ids[at:]])
+    return new_h, new_pos, new_visual, new_ids

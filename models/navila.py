@@ -407,7 +407,7 @@ class NaVILA(Backend):
             per_frame = [hist[0][frame_of == f] for f in range(self.num_frames - 1)] + [cur[0]]
             info = {"kept_current": sel.current[0].tolist(), "kept_history": sel.history[0].tolist()}
         embeds, visual = self._splice(per_frame)
-        in_llm = isinstance(self.pruner, LLMPruner) or self.pruner.decode_layer is not None
+        in_llm = self.pruner.in_llm
         pruner = self.pruner if in_llm and self.pruner.keep_for(n) < n else None
         self.runner.reset()
         cache = DynamicCache()

@@ -465,7 +465,7 @@ class StreamVLN(Backend):
 
     def set_pruner(self, pruner: Pruner) -> None:
         """Use `pruner` from the next call on (weights and caches are untouched)."""
-        if (isinstance(pruner, LLMPruner) or pruner.decode_layer is not None) and not self.kv_cache:
+        if pruner.in_llm and not self.kv_cache:
             raise ValueError(f"in-LLM pruner {pruner.name!r} needs kv_cache: true (it prunes inside the LM's calls)")
         super().set_pruner(pruner)
 
@@ -608,7 +608,7 @@ class StreamVLN(Backend):
         begin a STOP; keeps the window state. An in-LLM pruner prunes the prefill's visual tokens."""
         offsets = torch.arange(new.shape[1], device=new.device) if offsets is None else offsets
         win = self.win
-        in_llm = isinstance(self.pruner, LLMPruner) or self.pruner.decode_layer is not None
+        in_llm = self.pruner.in_llm
         pruner = self.pruner if in_llm and self.pruning(self.grid**2) else None
         if self.kv_cache:
             if win.cache is None:

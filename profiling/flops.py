@@ -17,7 +17,7 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from models import backend_class
-from pruners import LLMPruner, Pruner, TokenBatch, build_pruner
+from pruners import LLMPruner, LLMStage, Pruner, TokenBatch, build_pruner
 
 
 def memory_frames(model: nn.Module) -> int:
@@ -72,8 +72,9 @@ def step_flops(
 ) -> dict:
     """FLOPs of one step: `vision` (the tower on one new frame; history frames come from the
     cache), `projector` (on `visual_tokens` tokens), `llm` (prefill of `visual_tokens +
-    text_tokens`; with an in-LLM pruner (FastV, SparseVLM) the layers after each of its pruning
-    layers see the fewer tokens it keeps, `num_frames` frames setting its budget), `pruner` (a
+    text_tokens`; with an in-LLM pruner or stage (FastV, SparseVLM, PruneVid's, ...) the layers after each of
+    its pruning layers see the fewer tokens it keeps, `num_frames` frames setting its budget; a two-stage
+    method's counts are those of its last prefill with `visual_tokens` visual tokens), `pruner` (a
     vision-side pruner's selection on random features of the backend's shapes: current frame +
     the model's memory frames; in-LLM selections are not counted), `total`. `model`: count on this
     instance's shapes (a loaded checkpoint) instead of the preset's, built on the meta device."""
@@ -97,7 +98,7 @@ def step_flops(
     else:
         x = torch.zeros(visual_tokens, vcfg.hidden_size, device=device)
         out["projector"] = count_flops(lambda: model.mm_projector(x))
-    in_llm = p if isinstance(p, LLMPruner) and visual_tokens else None
+    in_llm = p if isinstance(p, LLMStage) and p.llm_layers and visual_tokens else None
     depth = len(model.llm.model.layers)
     lengths = prefill_lengths(in_llm, depth, visual_tokens, text_tokens, num_frames)
     out["llm"] = count_flops(lambda: llm_prefill(model.llm, lengths, device))

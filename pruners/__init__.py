@@ -23,7 +23,7 @@ from . import (  # noqa: F401  (registers)
     visionzip,
     vispruner,
 )
-from .base import ClipPruner, FramePruner, LLMPruner, Pruner, merge_into_kept
+from .base import ClipPruner, FramePruner, LLMPruner, LLMStage, MeasuredLLMStage, Pruner, merge_into_kept
 from .budget import keep_count
 from .registry import build_pruner, list_pruners, register_pruner
 from .types import LLMPrune, Selection, TokenBatch
@@ -33,6 +33,8 @@ __all__ = [
     "FramePruner",
     "LLMPrune",
     "LLMPruner",
+    "LLMStage",
+    "MeasuredLLMStage",
     "Pruner",
     "Selection",
     "TokenBatch",

@@ -10,8 +10,9 @@ A clip pruner (`ClipPruner`: the temporal methods DyCoke, FastVID, PruneVid, Hol
 merging) works on the clip of history frames followed by the current frame at once and may merge tokens
 across frames or keep a few more than the budget; its kept tokens are split back into current and history.
 
-An in-LLM pruner (SparseVLM, FastV) keeps every token before the LLM (`select` is the identity)
-and lists in `llm_layers` the decoder layers whose attention the backend must hand to it.
+An in-LLM pruner (`LLMPruner`: SparseVLM, FastV, PDrop, DART) keeps every token before the LLM (`select` is the
+identity) and lists in `llm_layers` the decoder layers whose attention the backend must hand to it; a
+two-stage method (PruneVid, HoliTom, MustDrop) selects before the LLM and prunes again in it (`LLMStage`).
 """
 
 from __future__ import annotations
@@ -48,6 +49,11 @@ class Pruner:
         self.keep = keep
         self.history_budget = history_budget
         self.seed = int(seed)
+
+    @property
+    def in_llm(self) -> bool:
+        """Whether it acts inside the LLM (an in-LLM stage in `llm_layers`, or a decode-time selection)."""
+        return bool(self.llm_layers) or self.decode_layer is not None
 
     def keep_for(self, num_tokens: int) -> int:
         """Kept tokens per frame of `num_tokens` (see `pruners.budget.keep_count`)."""
@@ -206,16 +212,21 @@ def sort_kept(kept: Tensor, tokens: Tensor | None) -> tuple[Tensor, Tensor | Non
     return kept, None if tokens is None else tokens[order]
 
 
-class LLMPruner(Pruner):
-    """A pruner that acts inside the LLM: every token enters it (`select` is the identity); after
-    each decoder layer in `llm_layers` the backend calls `prune_in_llm` with that layer's
-    attention rows and output. `prepare_llm` starts each prefill and fixes the budget: `keep` per
-    frame times the number of frames among the visual tokens. `renumber_positions`: whether the
-    tokens after a pruning layer get contiguous positions (SparseVLM v1.5) or keep theirs (FastV).
-    `attention_from`: `"layer"`, the pruning layer's own attention (FastV, SparseVLM), `"next"`,
-    the attention the next layer's normalisation and query / key projections give over the pruning
-    layer's output (PyramidDrop's ranking), or `"keys"`: no attention; the backend calls
-    `prune_with_keys` with the layer's post-RoPE keys and the LLM's final norm of its output (DART).
+class LLMStage(Pruner):
+    """The in-LLM interface the layer runner calls: after each decoder layer in `llm_layers` it hands the
+    pruner that layer's attention rows (or keys) and output. `prepare_llm` starts each prefill and fixes
+    the budget. `renumber_positions`: whether the tokens after a pruning layer get contiguous positions
+    (SparseVLM v1.5) or keep theirs (FastV). `attention_from`: `"layer"`, the pruning layer's own
+    attention (FastV, SparseVLM), `"next"`, the attention the next layer's normalisation and query / key
+    projections give over the pruning layer's output (PyramidDrop's ranking), `"unmasked"`, the pruning
+    layer's attention from its pre-RoPE queries and keys over this prefill without the causal mask
+    (PruneVid's), or `"keys"`: no attention; the backend calls `prune_with_keys` with the layer's post-RoPE
+    keys and the LLM's final norm of its output (DART). `cropped_layers(layer)`: the earlier layers whose
+    cached entries of this prefill are cut to the tokens that survive the prune after `layer` (PruneVid,
+    MustDrop; by default none: each layer caches the tokens it saw).
+
+    `LLMPruner` is the in-LLM-only case; a two-stage method (PruneVid, HoliTom, MustDrop) is a `ClipPruner`
+    that is an `LLMStage` too, its in-LLM stage on when `llm_layers` is not empty.
     """
 
     attention_from: ClassVar[str] = "layer"
@@ -235,6 +246,10 @@ class LLMPruner(Pruner):
         `visual_tokens` of `num_frames` frames (merged tokens included): the shapes FLOP counts need."""
         raise NotImplementedError
 
+    def cropped_layers(self, layer: int) -> tuple[int, ...]:
+        """Layers (<= `layer`) whose cache entries of this prefill keep only the tokens left after `layer`'s prune."""
+        return ()
+
     def prune_in_llm(self, layer: int, attn: Tensor, hidden: Tensor, visual_index: Tensor) -> LLMPrune:
         """Prune the visual tokens at `visual_index` `(V,)` after decoder `layer`. attn
         `(B, H, T, L)`: that layer's (or, with `attention_from = "next"`, the next layer's) attention
@@ -249,3 +264,38 @@ class LLMPruner(Pruner):
         prefill's L tokens with the KV heads concatenated; normed `(B, L, C)`, the LLM's final norm of the
         layer's output `hidden` `(B, L, C)`."""
         raise NotImplementedError
+
+
+class LLMPruner(LLMStage):
+    """A pruner that acts inside the LLM only: every token enters it (`select` is the identity), and the
+    budget is `keep` per frame times the number of frames among the visual tokens (`prepare_llm`)."""
+
+
+class MeasuredLLMStage(LLMStage):
+    """The in-LLM stage of a two-stage method, whose counts depend on the data: `visual_counts` gives the
+    counts of the last prefill that started with as many visual tokens (FLOP counts of a measured call)."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.measured: dict[int, tuple[int, ...]] = {}  # visual tokens in -> counts after each layer
+
+    def prepare_llm(self, inputs_embeds: Tensor, visual_index: Tensor, num_frames: int = 1) -> None:
+        if int(visual_index[-1]) + 1 >= inputs_embeds.shape[1]:
+            raise ValueError(f"pruner {self.name!r} needs text tokens after the last visual token")
+        self.visual_in = int(visual_index.numel())
+        self.counts: list[int] = []
+
+    def record(self, kept: int) -> None:
+        """After each of its layers: `kept` visual tokens are left."""
+        self.counts.append(kept)
+        if len(self.counts) == len(self.llm_layers):
+            self.measured[self.visual_in] = tuple(self.counts)
+
+    def visual_counts(self, visual_tokens: int, num_frames: int = 1) -> tuple[int, ...]:
+        counts = self.measured.get(visual_tokens)
+        if counts is None:
+            raise ValueError(
+                f"pruner {self.name!r} keeps a data-dependent number of tokens in the LLM; run a prefill with "
+                f"{visual_tokens} visual tokens first (measured: {sorted(self.measured)})"
+            )
+        return counts

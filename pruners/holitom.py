@@ -19,9 +19,10 @@ from ._common import (
     topk_lowest_index,
     unit_cosine,
 )
-from .base import ClipPruner, sort_kept
+from .base import ClipPruner, MeasuredLLMStage, sort_kept
 from .prunevid import _check_noise, _dpc_centers
 from .registry import register_pruner
+from .types import LLMPrune
 
 
 def _static_windows(above: Tensor, max_window_size: int) -> tuple[list[tuple[int, int]], int]:
@@ -103,7 +104,9 @@ def holitom_select(
     `holitom.py`): distances in float64 for float64 input and exact (upstream: float32 `cdist`);
     ties by index (upstream `topk`); cosines snapped at 1 and 0 for zero vectors; the grid layout
     (`mm_newline_position == "grid"`: tokens sorted by position per frame, the static ones in the
-    window's first frame, a newline token per non-empty row) is left to the caller.
+    window's first frame, a newline token per non-empty row) is left to the caller; `d > 0` selects
+    the contextual tokens' positions with the mask itself (upstream's `pos.masked_select(mask.unsqueeze(-1))`
+    broadcasts to `(W, M, M)` and crashes whenever a frame has contextual tokens).
     """
     check_features_and_scores(features, attention, "attention")
     if features.dim() != 3:
@@ -209,19 +212,39 @@ def holitom_llm_merge(hidden: Tensor, attention: Tensor, r: float = 0.5) -> tupl
 
 
 @register_pruner("holitom")
-class HoliTomPruner(ClipPruner):
-    """HoliTom's pre-LLM stage on the clip of history frames and the current frame: `retain_ratio =
-    (k - 0.5) / N`, so an all-dynamic frame keeps exactly `ceil(N r) = k` (`k / N` rounds up to k + 1 for
-    some k); static windows raise the others' share, as upstream.
-    The attention each token receives in the tower's last layer (`TokenBatch.attention`) stands in for
-    upstream's; density noise is zero. The in-LLM merge (`holitom_llm_merge`) is not wired."""
+class HoliTomPruner(MeasuredLLMStage, ClipPruner):
+    """HoliTom: its pre-LLM stage on the clip of history frames and the current frame, then its in-LLM merge.
+
+    Pre-LLM: `retain_ratio = (k - 0.5) / N`, so an all-dynamic frame keeps exactly `ceil(N r) = k` (`k / N`
+    rounds up to k + 1 for some k); static windows raise the others' share, as upstream. The attention each
+    token receives in the tower's last layer (`TokenBatch.attention`) stands in for upstream's; density noise
+    is zero. In the LLM (after `llm_layer`, upstream `HOLITOM_k - 1` = 17; None: off): `holitom_llm_merge`
+    with `r` on the layer's head-mean attention of the last prompt token and its output; the kept tokens
+    keep their positions, earlier layers' caches every token (upstream)."""
 
     requires = ("attention",)
 
-    def __init__(self, tau: float = 0.65, beta: float = 0.6, d: float = 0.0, k: int = 7, **kwargs):
+    def __init__(
+        self,
+        tau: float = 0.65,
+        beta: float = 0.6,
+        d: float = 0.0,
+        k: int = 7,
+        llm_layer: int | None = 17,
+        r: float = 0.5,
+        **kwargs,
+    ):
         super().__init__(**kwargs)
         self.options = dict(tau=tau, beta=beta, d=d, k=k)
         holitom_select(torch.zeros(1, 1, 1), torch.zeros(1, 1), **self.options)  # checks them, naming a bad one
+        self.llm_layers = () if llm_layer is None else (check_int("llm_layer", llm_layer, 0),)
+        self.r = check_real("r", r, 0.0, 1.0)
 
     def clip(self, frames, attention, global_token, k, grid):
         return sort_kept(*holitom_select(frames, attention, (k - 0.5) / frames.shape[1], **self.options))
+
+    def prune_in_llm(self, layer: int, attn: Tensor, hidden: Tensor, visual_index: Tensor) -> LLMPrune:
+        last = attn[0, :, -1, visual_index].to(compute_dtype(attn)).mean(dim=0)  # (V,) head mean, last token
+        kept, merged = holitom_llm_merge(hidden[0, visual_index], last, self.r)
+        self.record(kept.numel())
+        return LLMPrune(kept[None], tokens=merged[None])

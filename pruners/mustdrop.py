@@ -16,8 +16,12 @@ from ._common import (
     topk_lowest_index,
     unit_cosine,
 )
-from .base import ClipPruner, sort_kept
+from .base import ClipPruner, MeasuredLLMStage, sort_kept
 from .registry import register_pruner
+from .types import LLMPrune
+
+# upstream's (global_thr, individual_thr) for LLaVA-1.5's 576 tokens kept to 192 / 128 / 64, by the share pruned
+THRESHOLDS = {1 - 192 / 576: (0.001, 0.001), 1 - 128 / 576: (0.0012, 0.001), 1 - 64 / 576: (0.011, 0.01)}
 
 
 def _check_pair(name: str, value: object) -> tuple[int, int]:
@@ -195,20 +199,50 @@ def mustdrop_prefill_select(
 
 
 @register_pruner("mustdrop")
-class MustDropPruner(ClipPruner):
-    """MustDrop's vision-encoding stage (spatial window merging) on each frame, before the projector,
-    as LightCompress places it: `keep` = the per-frame budget, raised to the fewest tokens the windows
-    allow (`N / m`: 81 of 729 with 3 x 3), so `N - r (m - 1) >= k` tokens are kept. `window: auto`
-    takes upstream's 3 x 3 where the grid divides by 3 (SigLIP-384's 27 x 27) and 2 x 2 otherwise (the
-    zoo agent's 8 x 8). The prefill and decode stages (`mustdrop_key_set`, `mustdrop_prefill_select`)
-    are not wired."""
+class MustDropPruner(MeasuredLLMStage, ClipPruner):
+    """MustDrop: its vision-encoding stage (spatial window merging) on each frame, then its prefill stage.
 
-    def __init__(self, window: str | tuple[int, int] | list[int] = "auto", threshold: float = 0.6, **kwargs):
+    Vision encoding, before the projector as LightCompress places it: `keep` = the per-frame budget, raised
+    to the fewest tokens the windows allow (`N / m`: 81 of 729 with 3 x 3), so `N - r (m - 1) >= k` tokens
+    are kept. `window: auto` takes upstream's 3 x 3 where the grid divides by 3 (SigLIP-384's 27 x 27) and
+    2 x 2 otherwise (the zoo agent's 8 x 8).
+    Prefill (after `llm_layers`, upstream 2 / 6 / 10 / 14; empty or None: off): `mustdrop_prefill_select` at
+    each, the key set (`mustdrop_key_set` with `keep_rate`, per frame) protected, on the received-attention
+    proxy for the [CLS] row (a merged window: its tokens' mean). Thresholds `auto`: upstream's pair for the
+    nearest of its pruned shares (192 / 128 / 64 of 576) to `1 - k / N`. Positions renumbered (`renumber`,
+    upstream); after the last layer the cache entries of layers `llm_layers[0]`.. keep the survivors (the
+    decode stage). The budget of the prefill stage is adaptive: the tables' kept counts are measured."""
+
+    def __init__(
+        self,
+        window: str | tuple[int, int] | list[int] = "auto",
+        threshold: float = 0.6,
+        llm_layers: list[int] | tuple[int, ...] | None = (2, 6, 10, 14),
+        keep_rate: float = 0.08,
+        global_thr: float | str = "auto",
+        individual_thr: float | str = "auto",
+        renumber: bool = True,
+        **kwargs,
+    ):
         super().__init__(**kwargs)
         if window != "auto":
             window = _check_pair("window", tuple(window) if isinstance(window, list) else window)
         self.window = window
         self.threshold = check_real("threshold", threshold, -1.0, 1.0)
+        layers = tuple(llm_layers or ())
+        if any(isinstance(x, bool) or not isinstance(x, int) or x < 0 for x in layers) or list(layers) != sorted(
+            set(layers)
+        ):
+            raise ValueError(f"llm_layers must be ascending distinct ints >= 0 (or empty: no prefill stage), got {llm_layers!r}")
+        self.llm_layers = layers
+        self.requires = ("attention",) if layers else ()
+        self.keep_rate = check_real("keep_rate", keep_rate, 0.0, 1.0, low_open=True)
+        self.thresholds = [
+            v if v == "auto" else check_real(name, v, 0.0, math.inf)
+            for name, v in (("global_thr", global_thr), ("individual_thr", individual_thr))
+        ]
+        self.renumber_positions = bool(renumber)
+        self.key: Tensor | None = None  # the last clip's key set, positions among its kept tokens
 
     def clip(self, frames, attention, global_token, k, grid):
         f, n, _ = frames.shape
@@ -219,4 +253,40 @@ class MustDropPruner(ClipPruner):
         least = n // (window[0] * window[1])
         kept, tokens = mustdrop_spatial_merge(frames, window, self.threshold, max(k, least), grid)  # (F, K)
         offsets = torch.arange(f, device=kept.device)[:, None] * n
-        return sort_kept((kept + offsets).flatten(), tokens.flatten(0, 1))
+        flat, tokens = sort_kept((kept + offsets).flatten(), tokens.flatten(0, 1))
+        if self.llm_layers:
+            key = (kept.gather(1, self._key_sets(kept, attention, window, grid)) + offsets).flatten()
+            self.key = torch.searchsorted(flat, key.sort().values)
+            pruned = 1 - k / n
+            auto = THRESHOLDS[min(THRESHOLDS, key=lambda share: abs(share - pruned))]
+            self.prefill_thresholds = tuple(a if v == "auto" else v for v, a in zip(self.thresholds, auto))
+        return flat, tokens
+
+    def _key_sets(self, kept: Tensor, attention: Tensor, window: tuple[int, int], grid) -> Tensor:
+        """Each frame's key set `(F, S)`: places in its kept tokens `(F, K)` (merged windows first)."""
+        f, n = attention.shape
+        h, w, ws_h, ws_w = _window_layout(n, grid, window)
+        att = attention.to(compute_dtype(attention))
+        windows = att.view(f, h // ws_h, ws_h, w // ws_w, ws_w).mean(dim=(2, 4)).flatten(1)  # (F, n_win)
+        r = (n - kept.shape[1]) // (ws_h * ws_w - 1)  # merged windows, listed first
+        score = att.gather(1, kept)  # (F, K)
+        rep = kept[:, :r]  # each merged window's last token
+        score[:, :r] = windows.gather(1, (rep // w) // ws_h * (w // ws_w) + (rep % w) // ws_w)
+        return mustdrop_key_set(score[:, None], self.keep_rate)  # one "head"
+
+    def cropped_layers(self, layer: int) -> tuple[int, ...]:
+        return tuple(range(self.llm_layers[0], layer + 1)) if layer == self.llm_layers[-1] else ()
+
+    def prune_in_llm(self, layer: int, attn: Tensor, hidden: Tensor, visual_index: Tensor) -> LLMPrune:
+        if layer == self.llm_layers[0]:
+            if self.key is None or (self.key.numel() and int(self.key.max()) >= visual_index.numel()):
+                raise ValueError(
+                    "mustdrop's prefill stage needs the key set of its vision stage on this call's visual tokens; "
+                    "call select on the clip first, with B = 1"
+                )
+            self.stage_key, self.key = self.key, None
+        kept, self.stage_key = mustdrop_prefill_select(
+            attn[0][..., visual_index], self.stage_key, *self.prefill_thresholds
+        )
+        self.record(kept.numel())
+        return LLMPrune(kept[None])

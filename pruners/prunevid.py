@@ -7,9 +7,10 @@ import math
 import torch
 from torch import Tensor
 
-from ._common import check_real, check_tensor, compute_dtype, normalize, snap_, topk_lowest_index
-from .base import ClipPruner, sort_kept
+from ._common import check_int, check_real, check_tensor, compute_dtype, normalize, snap_, topk_lowest_index
+from .base import ClipPruner, MeasuredLLMStage
 from .registry import register_pruner
+from .types import LLMPrune
 
 MIN_CLUSTER_TOKENS = 15  # upstream clusters a token set only when it holds more than 14 tokens
 
@@ -266,26 +267,68 @@ def prunevid_llm_select(attention: Tensor, segments: Tensor, alpha: float = 0.4)
 
 
 @register_pruner("prunevid")
-class PruneVidPruner(ClipPruner):
-    """PruneVid's pre-LLM stage on the clip of history frames and the current frame.
+class PruneVidPruner(MeasuredLLMStage, ClipPruner):
+    """PruneVid: its pre-LLM stage on the clip of history frames and the current frame, then its in-LLM stage.
 
-    `cluster_ratio = max(k / N, 1 / 15)` (an all-dynamic frame keeps `int(N * cluster_ratio)` = the
+    Pre-LLM: `cluster_ratio = max(k / N, 1 / 15)` (an all-dynamic frame keeps `int(N * cluster_ratio)` = the
     per-frame budget; below 1/15 upstream's 15-token sets get no cluster), static merging removes
     more. For short clips (one frame; most calls of a StreamVLN window) the temporal cluster count is
     at least 1 and the temporal DPC-KNN `k` at most the frame count (upstream raises); the token sets'
     DPC-KNN keeps `k`. Density noise is zero.
-    The in-LLM stage (`prunevid_llm_select`) is not wired."""
+    In the LLM (`llm_layer`, upstream `selected_layer` 10; None: off): `prunevid_llm_select` with `alpha` on
+    that layer's unmasked pre-RoPE attention of the text after the visual tokens, the pre-LLM stage's
+    segments mapping the LLM's visual tokens (ascending flat order) to upstream's layout; the layer's output
+    and the cache entries of layers 0..`llm_layer` keep the selected tokens, at their positions (upstream)."""
 
-    def __init__(self, temporal_segment_ratio: float = 0.25, tau: float = 0.8, k: int = 7, **kwargs):
+    attention_from = "unmasked"
+
+    def __init__(
+        self,
+        temporal_segment_ratio: float = 0.25,
+        tau: float = 0.8,
+        k: int = 7,
+        llm_layer: int | None = 10,
+        alpha: float = 0.4,
+        **kwargs,
+    ):
         super().__init__(**kwargs)
         self.temporal_segment_ratio = check_real("temporal_segment_ratio", temporal_segment_ratio, 0.0, 1.0, True)
         self.tau = check_real("tau", tau, -1.0, 1.0)
         if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 15:
             raise ValueError(f"k must be an int in [1, 15], got {k!r}")
         self.k = k
+        self.llm_layers = () if llm_layer is None else (check_int("llm_layer", llm_layer, 0),)
+        self.alpha = check_real("alpha", alpha, 0.0, 1.0)
+        self.layout: tuple[Tensor, Tensor] | None = None  # the last clip's upstream order and segments
 
     def clip(self, frames, attention, global_token, k, grid):
         f, n, _ = frames.shape
         ratio = self.temporal_segment_ratio if int(f * self.temporal_segment_ratio) >= 1 else 1.0
-        kept, tokens, _ = prunevid_select(frames, ratio, self.tau, max(k / n, 1 / 15), min(self.k, f), spatial_k=self.k)
-        return sort_kept(kept, tokens)
+        kept, tokens, segments = prunevid_select(
+            frames, ratio, self.tau, max(k / n, 1 / 15), min(self.k, f), spatial_k=self.k
+        )
+        kept, order = kept.sort()  # order[p]: the upstream place of the p-th kept token
+        self.layout = (order, segments)
+        return kept, tokens[order]
+
+    def cropped_layers(self, layer: int) -> tuple[int, ...]:
+        return tuple(range(layer + 1))
+
+    def prune_in_llm(self, layer: int, attn: Tensor, hidden: Tensor, visual_index: Tensor) -> LLMPrune:
+        v = visual_index.numel()
+        if self.layout is None or self.layout[0].numel() != v:
+            got = None if self.layout is None else self.layout[0].numel()
+            raise ValueError(
+                f"prunevid's in-LLM stage needs its pre-LLM selection of this call's {v} visual tokens (it has {got}); "
+                "call select on the clip first, with B = 1"
+            )
+        order, segments = self.layout
+        self.layout = None
+        att = attn[0][..., visual_index]  # (H, T, V) in the LLM's order
+        upstream = torch.empty_like(att)
+        upstream[..., order] = att
+        rank = torch.empty_like(order)
+        rank[order] = torch.arange(v, device=order.device)  # upstream place -> the LLM's
+        keep = rank[prunevid_llm_select(upstream, segments, self.alpha)].sort().values
+        self.record(keep.numel())
+        return LLMPrune(keep[None])

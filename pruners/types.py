@@ -115,8 +115,10 @@ class LLMPrune:
 
     keep: `(B, k)` ascending indices into the current visual span (the layer's output is
     gathered at these). extra: `(B, c, C)` hidden states inserted right after the kept visual
-    tokens (SparseVLM's recycled clusters), or None.
+    tokens (SparseVLM's recycled clusters), or None. tokens: `(B, k, C)` hidden states that replace
+    the kept tokens' (HoliTom's merged tokens), or None.
     """
 
     keep: Tensor
     extra: Tensor | None = None
+    tokens: Tensor | None = None

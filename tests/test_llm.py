@@ -15,22 +15,6 @@ from pruners.dart import dart_select
 from pruners.dycoke import dycoke_kv_select
 
 
-@pytest.fixture(scope="module")
-def lm():
-    torch.manual_seed(0)
-    cfg = Qwen2Config(
-        vocab_size=50,
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=4,
-        num_attention_heads=4,
-        num_key_value_heads=2,
-        max_position_embeddings=512,
-        attn_implementation="eager",
-    )
-    return Qwen2ForCausalLM(cfg).eval()
-
-
 def continue_from(lm, h, pos, first):
     """The last position's logits of `lm`'s decoder layers `first`.. run on hidden states `h` `(1, L, C)`
     at positions `pos` `(1, L)`, causally, without a cache (the reference for a pruned prefill)."""

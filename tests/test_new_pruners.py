@@ -16,6 +16,11 @@ from pruners.mustdrop import mustdrop_spatial_merge
 from pruners.prunevid import prunevid_select
 
 NEW = ["fastervlm", "cdpruner", "dycoke", "fastvid", "prunevid", "holitom", "mustdrop"]
+LLM_STAGE = {
+    "prunevid": {"llm_layer": 1},
+    "holitom": {"llm_layer": 1},
+    "mustdrop": {"llm_layers": [0, 1]},
+}  # 4-layer LMs
 
 
 def clip(gen, t=8, n=81, d=12):
@@ -123,14 +128,14 @@ def test_holitom_is_its_selection_with_retain_ratio_k_over_n(gen, t):
 @pytest.mark.parametrize("ratio, keep", [(0.7, 25), (0.9, 9)])  # 9 x 9 grid, 3 x 3 windows: at least 9 kept
 def test_mustdrop_merges_each_frame_to_the_budget_or_the_fewest_its_windows_allow(gen, ratio, keep):
     frames, _, _, batch = clip(gen, t=2)
-    kept, tokens = whole(build_pruner("mustdrop", ratio=ratio).select(batch), batch)
+    kept, tokens = whole(build_pruner("mustdrop", ratio=ratio, llm_layers=[]).select(batch), batch)
     idx, merged = mustdrop_spatial_merge(frames, (3, 3), 0.6, keep, (9, 9))
     want = (idx + torch.arange(3)[:, None] * 81).flatten()
     order = want.argsort()
     assert kept.tolist() == want[order].tolist()
     torch.testing.assert_close(tokens, merged.flatten(0, 1)[order], rtol=0, atol=1e-12)
     small = TokenBatch(frames[-1:, :64], grid=(8, 8))  # window auto: 2 x 2 on a grid 3 does not divide
-    assert build_pruner("mustdrop", ratio=0.9).select(small).current.shape == (1, 16)
+    assert build_pruner("mustdrop", ratio=0.9, llm_layers=[]).select(small).current.shape == (1, 16)
     with pytest.raises(ValueError, match="window"):
         build_pruner("mustdrop", window=[2, 2, 2])
 
@@ -145,7 +150,8 @@ def rgb(n, seed=0):
 @pytest.mark.parametrize("backend", ["streamvln", "navila"])
 def test_every_new_pruner_drives_both_backends(name, backend):
     kw = dict(window=4, max_new_tokens=3) if backend == "streamvln" else dict(max_new_tokens=2)
-    m = build_backend(backend, preset="tiny", seed=1, pruner=build_pruner(name, ratio=0.8), **kw)
+    pruner = build_pruner(name, ratio=0.8, **LLM_STAGE.get(name, {}))
+    m = build_backend(backend, preset="tiny", seed=1, pruner=pruner, **kw)
     m.reset("Walk past the table and stop at the door.")
     actions = [m.act(f) for f in rgb(6)]
     assert all(a in (0, 1, 2, 3) for a in actions)

@@ -94,6 +94,7 @@ def make_pruner(name: str, ratio: float, seed: int = 0):
             f"vision-side pruners: {', '.join(drawable)}"
         )
     pruner.decode_layer = None  # only the selection before the LM is drawn or measured (DyCoke: its stage 1)
+    pruner.llm_layers = ()  # (PruneVid, HoliTom, MustDrop: their pre-LLM stage)
     return pruner
 
 
