@@ -10,6 +10,9 @@ pruners: [none, ours, sparsevlm, divprune, vispruner]
 pruner_args:               # per-method settings for this model (the tiny LLM has 4 decoder layers)
   sparsevlm: {layers: [0, 1, 2]}
   pdrop: {layers: [0, 1, 2]}
+  mustdrop: {llm_layers: [0, 1, 2]}
+  prunevid: {llm_layer: 1}
+  holitom: {llm_layer: 1}
 ratio: 0.9
 repeats: 5
 warmup: 1

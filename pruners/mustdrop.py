@@ -64,10 +64,12 @@ def mustdrop_spatial_merge(
     The (H, W) token grid (row-major; square `sqrt(N)` when `grid` is None) is cut into windows of
     `window = (ws_h, ws_w)`, `m = ws_h * ws_w` tokens each, numbered row-major; a window's score is
     its mean off-diagonal cosine `s_w = sum_{i != j in w} cos(f_i, f_j) / (m (m - 1))`. Budget: with
-    `keep=None`, `r = #{w : s_w >= threshold}`, minimised over the leading (batch) dims as upstream;
+    `keep=None`, `r = #{w : s_w >= threshold}` (the threshold rounded to float32, as upstream's
+    `torch.tensor(threshold)`), minimised over the leading (batch) dims as upstream;
     with `keep`, `r = (N - keep) // (m - 1)` (LightCompress `retained_tokens`), so `N - r (m - 1)`
     tokens remain (729 on 27 x 27 with 3 x 3: keep 218 / 145 -> r 63 / 73, 225 / 145 kept; keep
-    below `N - (N / m)(m - 1)` = 81 raises, upstream's top-k crashes). The `r` top-scoring windows
+    below `N - (N / m)(m - 1)` = 81 raises: LightCompress merges every window for keep 74..80, leaving 81,
+    and its top-k crashes below). The `r` top-scoring windows
     (descending, ties to the lowest window) each become their mean token, placed at their last
     (bottom-right) token's index; the tokens of the other windows follow unchanged, ascending.
     features `(..., N, D)` -> kept `(..., K)` long indices in that upstream order (merged windows by
@@ -106,7 +108,7 @@ def mustdrop_spatial_merge(
     sim.diagonal(dim1=-2, dim2=-1).zero_()
     score = sim.flatten(-2).sort(dim=-1).values.sum(dim=-1) / (m * (m - 1))  # (B, n_win), order-free sum
     if keep is None:
-        r = int((score >= threshold).sum(dim=-1).min())
+        r = int((score >= float(torch.tensor(threshold, dtype=torch.float32))).sum(dim=-1).min())
     else:
         r = (n - keep) // (m - 1)
     b = x.shape[0]

@@ -33,6 +33,10 @@ def test_the_runs_are_unpruned_then_every_pruner_at_every_ratio_into_named_folde
     )
     assert {"pruner_args.sparsevlm.layers=[0,1]", "+pruner_args.pdrop.renumber=false"} <= set(steps["efficiency"])
     assert "+pruner_args.dycoke.kv_layer=2" in steps["efficiency"]  # DyCoke's decode-time selection: from layer 2
+    two_stage = {"pruner_args.mustdrop.llm_layers=[0,1]", "+pruner_args.mustdrop.renumber=false"}
+    assert two_stage | {"pruner_args.prunevid.llm_layer=1", "pruner_args.holitom.llm_layer=1"} <= set(
+        steps["efficiency"]
+    )
 
 
 def test_the_experiment_gives_the_in_llm_pruners_the_zoo_agents_layers():
@@ -42,6 +46,15 @@ def test_the_experiment_gives_the_in_llm_pruners_the_zoo_agents_layers():
 
     upstream = {"sparsevlm": [2, 6, 15], "pdrop": [7, 15, 23]}
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        for pruner, layer in {"prunevid": 10, "holitom": 17}.items():
+            cfg = compose("config", overrides=["+experiment=embedded_table1", f"pruner={pruner}"])
+            assert (cfg.pruner.llm_layer, compose("config", overrides=[f"pruner={pruner}"]).pruner.llm_layer) == (
+                1,
+                layer,
+            )
+        cfg = compose("config", overrides=["+experiment=embedded_table1", "pruner=mustdrop"])
+        assert (list(cfg.pruner.llm_layers), cfg.pruner.renumber) == ([0, 1], False)
+        assert list(compose("config", overrides=["pruner=mustdrop"]).pruner.llm_layers) == [2, 6, 10, 14]
         for pruner, layers in upstream.items():
             cfg = compose("config", overrides=["+experiment=embedded_table1", f"pruner={pruner}"])
             assert (list(cfg.pruner.layers), cfg.pruner.renumber, cfg.logger.name) == ([0, 1], False, "none")

@@ -126,3 +126,19 @@ def test_visual_counts_match_what_the_layer_runner_prefills(name, kwargs):
     visual = 729  # the first call: the current frame only, unpooled for an in-LLM pruner
     expect = prefill_lengths(pruner, depth, visual, m.last_call.prompt_tokens - visual, 1)
     assert seen[:depth] == expect and expect[-1] < expect[0]
+
+
+def test_a_two_stage_method_counts_its_measured_in_llm_lengths_and_refuses_unmeasured_ones():
+    from pruners import build_pruner
+
+    m = build_backend("streamvln", preset="tiny")
+    pruner = build_pruner("prunevid", ratio=0.9, llm_layer=1)
+    v, t = 500, 40
+    with pytest.raises(ValueError, match="run a prefill with 500 visual tokens first"):
+        step_flops("streamvln", "tiny", v, t, pruner=pruner)
+    pruner.measured[v] = (120,)  # what a prefill of 500 visual tokens left after layer 1
+    f = step_flops("streamvln", "tiny", v, t, pruner=pruner)
+    cfg = m.llm.config
+    lengths = [t + v, t + v] + [t + 120] * (cfg.num_hidden_layers - 2)
+    assert f["llm"] == sum(layer_flops(cfg, n) for n in lengths) + 2 * cfg.hidden_size * cfg.vocab_size
+    assert f["pruner"] > 0  # its pre-LLM stage is counted too

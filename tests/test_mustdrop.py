@@ -37,7 +37,8 @@ def ref_spatial(xs, grid, window=(3, 3), threshold=0.6, keep=None):
     m, n = len(wins[0]), h * w
     scores = [ref_scores(x, wins) for x in xs]
     if keep is None:
-        r = min(sum(1 for s in sc if s >= threshold) for sc in scores)
+        t32 = float(np.float32(threshold))  # upstream's torch.tensor(threshold) is float32
+        r = min(sum(1 for s in sc if s >= t32) for sc in scores)
     else:
         r = (n - keep) // (m - 1)
     out = []
@@ -125,6 +126,13 @@ def test_spatial_threshold_counts(clip9):
     assert kept.shape == (81,)  # every window passes
     last = {(gi * 3 + 2) * 27 + gj * 3 + 2 for gi in range(9) for gj in range(9)}
     assert set(kept.tolist()) == last
+
+
+def test_spatial_threshold_is_compared_in_float32_as_upstream():
+    c = 0.2 + 2e-8  # tokens u, u, u, v with cos(u, v) = c: the window scores 0.5 + c / 2 = 0.6 + 1e-8 < float32(0.6)
+    x = torch.tensor([[1.0, 0.0]] * 3 + [[c, math.sqrt(1 - c * c)]], dtype=torch.float64)
+    assert mustdrop_spatial_merge(x, (2, 2), 0.6, grid=(2, 2))[0].tolist() == [0, 1, 2, 3]
+    assert mustdrop_spatial_merge(x, (2, 2), 0.6 - 1e-7, grid=(2, 2))[0].tolist() == [3]
 
 
 def test_spatial_threshold_batch_takes_min_count(clip9):

@@ -73,7 +73,13 @@ def summaries(args) -> list[tuple[str, list[str]]]:
         f"model.checkpoint={args.checkpoint}",
         f"pruners=[{','.join(['none', *args.pruners])}]",
         *(f"pruner_args.{p}.layers={layers}" for p in ("sparsevlm", "pdrop")),  # the experiment's in-LLM stages
-        *(f"+pruner_args.{p}.renumber={renumber}" for p in ("sparsevlm", "pdrop")),
+        f"pruner_args.mustdrop.llm_layers={layers}",
+        *(f"+pruner_args.{p}.renumber={renumber}" for p in ("sparsevlm", "pdrop", "mustdrop")),
+        *(
+            f"pruner_args.{p}.llm_layer={args.in_llm['layer']}"
+            for p in ("prunevid", "holitom")
+            if "layer" in args.in_llm
+        ),
         *([f"+pruner_args.dycoke.kv_layer={args.in_llm['decode_layer']}"] if "decode_layer" in args.in_llm else []),
         "repeats=20",
         "warmup=2",
