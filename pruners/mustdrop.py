@@ -235,7 +235,9 @@ class MustDropPruner(MeasuredLLMStage, ClipPruner):
         if any(isinstance(x, bool) or not isinstance(x, int) or x < 0 for x in layers) or list(layers) != sorted(
             set(layers)
         ):
-            raise ValueError(f"llm_layers must be ascending distinct ints >= 0 (or empty: no prefill stage), got {llm_layers!r}")
+            raise ValueError(
+                f"llm_layers must be ascending distinct ints >= 0 (or empty: no prefill stage), got {llm_layers!r}"
+            )
         self.llm_layers = layers
         self.requires = ("attention",) if layers else ()
         self.keep_rate = check_real("keep_rate", keep_rate, 0.0, 1.0, low_open=True)
