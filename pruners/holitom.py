@@ -215,7 +215,7 @@ def holitom_llm_merge(hidden: Tensor, attention: Tensor, r: float = 0.5) -> tupl
 class HoliTomPruner(MeasuredLLMStage, ClipPruner):
     """HoliTom: its pre-LLM stage on the clip of history frames and the current frame, then its in-LLM merge.
 
-    Pre-LLM: `retain_ratio = (k - 0.5) / N`, so an all-dynamic frame keeps exactly `ceil(N r) = k` (`k / N`
+    Pre-LLM, on the projected tokens (upstream: after LLaVA-OneVision's projector): `retain_ratio = (k - 0.5) / N`, so an all-dynamic frame keeps exactly `ceil(N r) = k` (`k / N`
     rounds up to k + 1 for some k); static windows raise the others' share, as upstream. The attention each
     token receives in the tower's last layer (`TokenBatch.attention`) stands in for upstream's; density noise
     is zero. In the LLM (after `llm_layer`, upstream `HOLITOM_k - 1` = 17; None: off): `holitom_llm_merge`
@@ -223,6 +223,7 @@ class HoliTomPruner(MeasuredLLMStage, ClipPruner):
     keep their positions, earlier layers' caches every token (upstream)."""
 
     requires = ("attention",)
+    projected = True
 
     def __init__(
         self,

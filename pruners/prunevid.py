@@ -167,8 +167,10 @@ def prunevid_select(
     `prunevid.py`): float64 in, float64 distances (upstream casts to float32); exact pairwise
     distances (upstream's `cdist` uses the matrix-product form, inexact near 0); ties by index
     (upstream `topk`); cosines snapped at 1 and zero vectors with cosine 0 (the `- W` self term is
-    kept, so a zero token's `sim` is lower); W = 1 gives no static token explicitly (upstream: NaN,
-    compares False); invalid ratios raise ValueError instead of crashing in `topk` / `argmin`.
+    kept, so a zero token's `sim` is lower); W = 1 gives no static token (upstream divides by
+    W - 1 = 0: +-inf or NaN by rounding, so most tokens would count as static; its segments never
+    have one frame, as it needs T >= 2 and refines segments to at least 2 frames); invalid ratios
+    raise ValueError instead of crashing in `topk` / `argmin`.
     """
     check_tensor("features", features, 3, "(T, N, D)")
     if features.dim() != 3:
@@ -270,8 +272,9 @@ def prunevid_llm_select(attention: Tensor, segments: Tensor, alpha: float = 0.4)
 class PruneVidPruner(MeasuredLLMStage, ClipPruner):
     """PruneVid: its pre-LLM stage on the clip of history frames and the current frame, then its in-LLM stage.
 
-    Pre-LLM: `cluster_ratio = max(k / N, 1 / 15)` (an all-dynamic frame keeps `int(N * cluster_ratio)` = the
-    per-frame budget; below 1/15 upstream's 15-token sets get no cluster), static merging removes
+    Pre-LLM, on the projected tokens (upstream: after PLLaVA's projector): `cluster_ratio = max((k + 0.5) / N,
+    1 / 15)` (an all-dynamic frame keeps `int(N * cluster_ratio)` = the per-frame budget, where `k / N` rounds
+    down to k - 1 for some k; below 1/15 upstream's 15-token sets get no cluster), static merging removes
     more. For short clips (one frame; most calls of a StreamVLN window) the temporal cluster count is
     at least 1 and the temporal DPC-KNN `k` at most the frame count (upstream raises); the token sets'
     DPC-KNN keeps `k`. Density noise is zero.
@@ -281,6 +284,7 @@ class PruneVidPruner(MeasuredLLMStage, ClipPruner):
     and the cache entries of layers 0..`llm_layer` keep the selected tokens, at their positions (upstream)."""
 
     attention_from = "unmasked"
+    projected = True
 
     def __init__(
         self,
@@ -305,7 +309,7 @@ class PruneVidPruner(MeasuredLLMStage, ClipPruner):
         f, n, _ = frames.shape
         ratio = self.temporal_segment_ratio if int(f * self.temporal_segment_ratio) >= 1 else 1.0
         kept, tokens, segments = prunevid_select(
-            frames, ratio, self.tau, max(k / n, 1 / 15), min(self.k, f), spatial_k=self.k
+            frames, ratio, self.tau, min(1.0, max((k + 0.5) / n, 1 / 15)), min(self.k, f), spatial_k=self.k
         )
         kept, order = kept.sort()  # order[p]: the upstream place of the p-th kept token
         self.layout = (order, segments)

@@ -96,6 +96,12 @@ def test_fastvid_is_its_selection_with_r_equal_to_the_budget(gen, t):
     assert len(kept) <= 16 * (t + 1)
 
 
+@pytest.mark.parametrize("keep", [55, 64, 72])  # int(729 * 64 / 729) rounds down to 63
+def test_prunevid_keeps_the_budget_of_an_all_dynamic_frame(gen, keep):
+    frame = TokenBatch(torch.randn(1, 729, 8, generator=gen, dtype=torch.float64), grid=(27, 27))
+    assert build_pruner("prunevid", keep=keep).select(frame).current.shape == (1, keep)
+
+
 @pytest.mark.parametrize("t", [0, 2, 8])
 def test_prunevid_is_its_selection_with_the_budget_as_cluster_ratio(gen, t):
     frames, _, _, batch = clip(gen, t=t)
@@ -103,7 +109,7 @@ def test_prunevid_is_its_selection_with_the_budget_as_cluster_ratio(gen, t):
     batch = TokenBatch(frames[-1:], history=frames[None, :-1] if t else None, grid=(9, 9))
     kept, tokens = whole(build_pruner("prunevid", ratio=0.8).select(batch), batch)
     ratio = 0.25 if int((t + 1) * 0.25) >= 1 else 1.0
-    want, merged, _ = prunevid_select(frames, ratio, 0.8, 16 / 81, min(7, t + 1), spatial_k=7)
+    want, merged, _ = prunevid_select(frames, ratio, 0.8, 16.5 / 81, min(7, t + 1), spatial_k=7)
     order = want.argsort()
     assert kept.tolist() == want[order].tolist()
     torch.testing.assert_close(tokens, merged[order], rtol=0, atol=1e-12)
