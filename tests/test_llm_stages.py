@@ -67,20 +67,27 @@ def prefill(lm, emb, pruner, visual):
     return run, cache, run.forward(emb, cache, pruner, visual)
 
 
-def test_prunevid_keeps_each_parts_most_attended_tokens_on_unmasked_pre_rope_attention_and_crops_caches(lm):
+@pytest.mark.parametrize("past", [0, 9])  # a later call of a window: the earlier entries stay in every cache
+def test_prunevid_keeps_each_parts_most_attended_tokens_on_unmasked_pre_rope_attention_and_crops_caches(lm, past):
     torch.manual_seed(1)
-    emb, step = torch.randn(1, PREFIX + VISUAL + TEXT, 32), torch.randn(1, 1, 32)
+    first, emb, step = torch.randn(1, past, 32), torch.randn(1, PREFIX + VISUAL + TEXT, 32), torch.randn(1, 1, 32)
     visual = torch.arange(PREFIX, PREFIX + VISUAL)
     pruner = build_pruner("prunevid", ratio=0.8, llm_layer=1, alpha=0.5)
     order = torch.randperm(VISUAL)  # the LLM's p-th visual token sits at upstream place order[p]
     segments = torch.tensor([[2, 8, 16], [1, 4, 20]])  # (W, static, dynamic): 8 + 16 + 4 + 20 = 48
     pruner.layout = (order, segments)
-    run, cache, got = prefill(lm, emb, pruner, visual)
+    run, cache = LayerwiseLM(lm), DynamicCache()
+    if past:
+        run.forward(first, cache)
+    got = run.forward(emb, cache, pruner, visual)
 
     ref = DynamicCache()
-    h1 = run_layers(lm, emb, torch.arange(60)[None], [0], ref)
+    if past:
+        run_layers(lm, first, torch.arange(past)[None], [0, 1, 2, 3], ref)
+    pos = past + torch.arange(60)[None]
+    h1 = run_layers(lm, emb, pos, [0], ref)
     layer = lm.model.layers[1]
-    x = layer.input_layernorm(h1)[0]  # (L, C)
+    x = layer.input_layernorm(h1)[0]  # (L, C) this call's tokens only
     q = layer.self_attn.q_proj(x).view(60, 4, 8).permute(1, 0, 2)  # (H, L, d) pre-RoPE
     k = layer.self_attn.k_proj(x).view(60, 2, 8).permute(1, 0, 2).repeat_interleave(2, dim=0)
     probs = (torch.einsum("hqd,hkd->hqk", q, k) / 8**0.5).softmax(dim=-1)  # no causal mask
@@ -92,12 +99,12 @@ def test_prunevid_keeps_each_parts_most_attended_tokens_on_unmasked_pre_rope_att
     keep = torch.tensor(sorted(p for p in range(VISUAL) if int(order[p]) in picked))
     assert keep.numel() == 4 + 8 + 2 + 10 and pruner.visual_counts(VISUAL) == (24,)
     seq = torch.cat([torch.arange(PREFIX), PREFIX + keep, torch.arange(PREFIX + VISUAL, 60)])
-    h2 = run_layers(lm, h1, torch.arange(60)[None], [1], ref)[:, seq]
-    crop(ref, [0, 1], seq)  # layers 0..llm_layer keep the selected tokens too
-    want = logits(lm, run_layers(lm, h2, seq[None], [2, 3], ref))  # kept tokens keep their positions
+    h2 = run_layers(lm, h1, pos, [1], ref)[:, seq]
+    crop(ref, [0, 1], torch.cat([torch.arange(past), past + seq]))  # layers 0..llm_layer keep the selected tokens too
+    want = logits(lm, run_layers(lm, h2, pos[:, seq], [2, 3], ref))  # kept tokens keep their positions
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
-    assert [cache.get_seq_length(i) for i in range(4)] == [36] * 4
-    torch.testing.assert_close(run.forward(step, cache, pruner), decode_step(lm, step, ref, torch.tensor([[60]])),
+    assert [cache.get_seq_length(i) for i in range(4)] == [past + 36] * 4
+    torch.testing.assert_close(run.forward(step, cache, pruner), decode_step(lm, step, ref, torch.tensor([[past + 60]])),
                                rtol=1e-5, atol=1e-5)  # fmt: skip
 
 
