@@ -28,12 +28,13 @@ def check_llm_pruner(pruner, depth: int) -> None:
     if isinstance(pruner, LLMStage) and pruner.llm_layers and max(pruner.llm_layers) >= depth - 1:
         raise ValueError(
             f"pruner {pruner.name!r} prunes after decoder layers {pruner.llm_layers}, but the LLM has "
-            f"{depth} layers (valid: 0..{depth - 2}); set its layers for this model"
+            f"{depth} layers (valid: 0..{depth - 2}); set pruner.{pruner.layer_setting} for this model "
+            "(+experiment=zoo_agent sets the zoo agent's)"
         )
     if pruner.decode_layer is not None and not 1 <= pruner.decode_layer <= depth - 1:
         raise ValueError(
             f"pruner {pruner.name!r} selects the visual KV before decoder layer {pruner.decode_layer}, but the LLM "
-            f"has {depth} layers (valid: 1..{depth - 1}); set its kv_layer for this model"
+            f"has {depth} layers (valid: 1..{depth - 1}); set pruner.kv_layer for this model"
         )
 
 

@@ -230,6 +230,7 @@ class LLMStage(Pruner):
     """
 
     attention_from: ClassVar[str] = "layer"
+    layer_setting: ClassVar[str] = "layers"  # the constructor setting that places `llm_layers` (error messages)
 
     def prepare_llm(self, inputs_embeds: Tensor, visual_index: Tensor, num_frames: int = 1) -> None:
         """Start a prefill. inputs_embeds `(B, L, C)`; visual_index `(V,)` ascending positions of the

@@ -118,6 +118,8 @@ class DARTPruner(LLMPruner):
     layers up to `layer` keep every token. `keys` are layer `layer`'s post-RoPE keys of this prefill, KV heads
     concatenated; `normed` the LLM's final norm of its output."""
 
+    layer_setting = "layer"
+
     attention_from = "keys"
 
     def __init__(self, layer: int = 1, pivot_image: int = 4, pivot_text: int = 4, **kwargs):

@@ -37,6 +37,8 @@ class FastVPruner(LLMPruner):
     per-frame budget of visual tokens by `fastv_scores` of that layer's attention, in their
     original order and positions (upstream: `fast_v_agg_layer` K = 2)."""
 
+    layer_setting = "agg_layer"
+
     def __init__(self, agg_layer: int = 2, **kwargs):
         super().__init__(**kwargs)
         if isinstance(agg_layer, bool) or not isinstance(agg_layer, int) or agg_layer < 1:

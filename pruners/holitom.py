@@ -222,6 +222,8 @@ class HoliTomPruner(MeasuredLLMStage, ClipPruner):
     with `r` on the layer's head-mean attention of the last prompt token and its output; the kept tokens
     keep their positions, earlier layers' caches every token (upstream)."""
 
+    layer_setting = "llm_layer"
+
     requires = ("attention",)
     projected = True
 

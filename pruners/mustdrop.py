@@ -215,6 +215,8 @@ class MustDropPruner(MeasuredLLMStage, ClipPruner):
     upstream); after the last layer the cache entries of layers `llm_layers[0]`.. keep the survivors (the
     decode stage). The budget of the prefill stage is adaptive: the tables' kept counts are measured."""
 
+    layer_setting = "llm_layers"
+
     def __init__(
         self,
         window: str | tuple[int, int] | list[int] = "auto",

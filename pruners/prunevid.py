@@ -283,6 +283,8 @@ class PruneVidPruner(MeasuredLLMStage, ClipPruner):
     segments mapping the LLM's visual tokens (ascending flat order) to upstream's layout; the layer's output
     and the cache entries of layers 0..`llm_layer` keep the selected tokens, at their positions (upstream)."""
 
+    layer_setting = "llm_layer"
+
     attention_from = "unmasked"
     projected = True
 

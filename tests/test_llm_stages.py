@@ -190,3 +190,8 @@ def test_backends_run_both_stages(name, kw, backend):
         assert len(counts) == len(pruner.llm_layers) and all(0 < c <= visual_in for c in counts)
     if name != "mustdrop":  # its thresholds keep every token of the tiny random model
         assert any(counts[-1] < visual_in for visual_in, counts in pruner.measured.items())
+
+
+def test_a_stage_beyond_the_model_names_its_setting():
+    with pytest.raises(ValueError, match=r"LLM has 4 layers \(valid: 0..2\); set pruner.llm_layer for this model"):
+        build_backend("streamvln", preset="tiny", pruner=build_pruner("prunevid"))
