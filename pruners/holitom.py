@@ -215,12 +215,13 @@ def holitom_llm_merge(hidden: Tensor, attention: Tensor, r: float = 0.5) -> tupl
 class HoliTomPruner(MeasuredLLMStage, ClipPruner):
     """HoliTom: its pre-LLM stage on the clip of history frames and the current frame, then its in-LLM merge.
 
-    Pre-LLM, on the projected tokens (upstream: after LLaVA-OneVision's projector): `retain_ratio = (k - 0.5) / N`, so an all-dynamic frame keeps exactly `ceil(N r) = k` (`k / N`
-    rounds up to k + 1 for some k); static windows raise the others' share, as upstream. The attention each
-    token receives in the tower's last layer (`TokenBatch.attention`) stands in for upstream's; density noise
-    is zero. In the LLM (after `llm_layer`, upstream `HOLITOM_k - 1` = 17; None: off): `holitom_llm_merge`
-    with `r` on the layer's head-mean attention of the last prompt token and its output; the kept tokens
-    keep their positions, earlier layers' caches every token (upstream)."""
+    Pre-LLM, on the projected tokens (upstream: after LLaVA-OneVision's projector): `retain_ratio =
+    (k - 0.5) / N`, so an all-dynamic frame keeps exactly `ceil(N r) = k` (`k / N` rounds up to k + 1 for
+    some k); static windows raise the others' share, as upstream. The attention each token receives in the
+    tower's last layer (`TokenBatch.attention`) stands in for upstream's; density noise is zero. In the LLM
+    (after `llm_layer`: upstream's `HOLITOM_k - 1` = 17 in `conf/pruner/holitom.yaml`; None: off):
+    `holitom_llm_merge` with `r` on the layer's head-mean attention of the last prompt token and its output;
+    the kept tokens keep their positions, earlier layers' caches every token (upstream)."""
 
     layer_setting = "llm_layer"
 
@@ -233,7 +234,7 @@ class HoliTomPruner(MeasuredLLMStage, ClipPruner):
         beta: float = 0.6,
         d: float = 0.0,
         k: int = 7,
-        llm_layer: int | None = 17,
+        llm_layer: int | None = None,
         r: float = 0.5,
         **kwargs,
     ):

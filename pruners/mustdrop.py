@@ -208,10 +208,11 @@ class MustDropPruner(MeasuredLLMStage, ClipPruner):
     to the fewest tokens the windows allow (`N / m`: 81 of 729 with 3 x 3), so `N - r (m - 1) >= k` tokens
     are kept. `window: auto` takes upstream's 3 x 3 where the grid divides by 3 (SigLIP-384's 27 x 27) and
     2 x 2 otherwise (the zoo agent's 8 x 8).
-    Prefill (after `llm_layers`, upstream 2 / 6 / 10 / 14; empty or None: off): `mustdrop_prefill_select` at
-    each, the key set (`mustdrop_key_set` with `keep_rate`, per frame) protected, on the received-attention
-    proxy for the [CLS] row (a merged window: its tokens' mean). Thresholds `auto`: upstream's pair for the
-    nearest of its pruned shares (192 / 128 / 64 of 576) to `1 - k / N`. Positions renumbered (`renumber`,
+    Prefill (after `llm_layers`: upstream's 2 / 6 / 10 / 14 in `conf/pruner/mustdrop.yaml`; empty or None:
+    off): `mustdrop_prefill_select` at each, the key set (`mustdrop_key_set` with `keep_rate`, per frame)
+    protected, on the received-attention proxy for the [CLS] row (a merged window: its tokens' mean).
+    Thresholds `auto`: upstream's pair for the nearest of its pruned shares (192 / 128 / 64 of 576) to
+    `1 - k / N`. Positions renumbered (`renumber`,
     upstream); after the last layer the cache entries of layers `llm_layers[0]`.. keep the survivors (the
     decode stage). The budget of the prefill stage is adaptive: the tables' kept counts are measured."""
 
@@ -221,7 +222,7 @@ class MustDropPruner(MeasuredLLMStage, ClipPruner):
         self,
         window: str | tuple[int, int] | list[int] = "auto",
         threshold: float = 0.6,
-        llm_layers: list[int] | tuple[int, ...] | None = (2, 6, 10, 14),
+        llm_layers: list[int] | tuple[int, ...] | None = None,
         keep_rate: float = 0.08,
         global_thr: float | str = "auto",
         individual_thr: float | str = "auto",

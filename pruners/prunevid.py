@@ -278,8 +278,9 @@ class PruneVidPruner(MeasuredLLMStage, ClipPruner):
     more. For short clips (one frame; most calls of a StreamVLN window) the temporal cluster count is
     at least 1 and the temporal DPC-KNN `k` at most the frame count (upstream raises); the token sets'
     DPC-KNN keeps `k`. Density noise is zero.
-    In the LLM (`llm_layer`, upstream `selected_layer` 10; None: off): `prunevid_llm_select` with `alpha` on
-    that layer's unmasked pre-RoPE attention of the text after the visual tokens, the pre-LLM stage's
+    In the LLM (after `llm_layer`: upstream's `selected_layer` 10 in `conf/pruner/prunevid.yaml`; None: off):
+    `prunevid_llm_select` with `alpha` on that layer's unmasked pre-RoPE attention of the text after the
+    visual tokens, the pre-LLM stage's
     segments mapping the LLM's visual tokens (ascending flat order) to upstream's layout; the layer's output
     and the cache entries of layers 0..`llm_layer` keep the selected tokens, at their positions (upstream)."""
 
@@ -293,7 +294,7 @@ class PruneVidPruner(MeasuredLLMStage, ClipPruner):
         temporal_segment_ratio: float = 0.25,
         tau: float = 0.8,
         k: int = 7,
-        llm_layer: int | None = 10,
+        llm_layer: int | None = None,
         alpha: float = 0.4,
         **kwargs,
     ):

@@ -192,6 +192,9 @@ def test_backends_run_both_stages(name, kw, backend):
         assert any(counts[-1] < visual_in for visual_in, counts in pruner.measured.items())
 
 
-def test_a_stage_beyond_the_model_names_its_setting():
+def test_a_stage_beyond_the_model_names_its_setting_and_none_turns_it_off():
+    assert [
+        build_pruner(n, **{s: None}).llm_layers for n, s in [("prunevid", "llm_layer"), ("mustdrop", "llm_layers")]
+    ] == [(), ()]
     with pytest.raises(ValueError, match=r"LLM has 4 layers \(valid: 0..2\); set pruner.llm_layer for this model"):
-        build_backend("streamvln", preset="tiny", pruner=build_pruner("prunevid"))
+        build_backend("streamvln", preset="tiny", pruner=build_pruner("prunevid", llm_layer=10))
