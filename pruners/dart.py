@@ -24,8 +24,9 @@ def dart_token_topk(keep: int, pivot_image: int = 4, pivot_text: int = 4) -> int
 
     729 -> 218 / 146 / 72 gives 27 / 18 / 9, so `dart_select` keeps 220 / 148 / 76 tokens (the
     `pivot_image` pivots come on top). Upstream: official `max_num_trunction // 8` (default 128 -> 16),
-    LightCompress `int(N * (1 - ratio) / 8)`. A keep below `pivot_image + pivot_text` gives 0 (only
-    the image pivots are kept).
+    LightCompress `int(N * (1 - ratio) / 8)` (its `dart.yml` `reduction_ratio: 0.7778` gives 15 on 576 tokens,
+    124 kept, not the official 132). A keep below `pivot_image + pivot_text` gives 0 (only the image pivots are
+    kept).
     """
     pivot_image, pivot_text = _check_pivots(pivot_image, pivot_text)
     return check_int("keep", keep, 1) // (pivot_image + pivot_text)
