@@ -52,6 +52,12 @@ def check_int(name: str, value: object, low: int, high: int | None = None) -> in
     return value
 
 
+def ascending_layers(layers: tuple) -> bool:
+    """Whether `layers` are distinct ints >= 0 (no bools) in ascending order (decoder layer indices)."""
+    ints = all(not isinstance(x, bool) and isinstance(x, int) and x >= 0 for x in layers)
+    return ints and list(layers) == sorted(set(layers))
+
+
 def check_real(name: str, value: object, low: float, high: float, low_open: bool = False) -> float:
     """Check that `value` is a real number in [low, high] (`(low, high]` with `low_open`)."""
     ok = not isinstance(value, bool) and isinstance(value, (int, float))

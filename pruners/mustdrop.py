@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from ._common import (
+    ascending_layers,
     check_real,
     check_tensor,
     compute_dtype,
@@ -212,9 +213,8 @@ class MustDropPruner(MeasuredLLMStage, ClipPruner):
     off): `mustdrop_prefill_select` at each, the key set (`mustdrop_key_set` with `keep_rate`, per frame)
     protected, on the received-attention proxy for the [CLS] row (a merged window: its tokens' mean).
     Thresholds `auto`: upstream's pair for the nearest of its pruned shares (192 / 128 / 64 of 576) to
-    `1 - k / N`. Positions renumbered (`renumber`,
-    upstream); after the last layer the cache entries of layers `llm_layers[0]`.. keep the survivors (the
-    decode stage). The budget of the prefill stage is adaptive: the tables' kept counts are measured."""
+    `1 - k / N`. Positions renumbered (`renumber`, upstream); after the last layer the cache entries of
+    layers `llm_layers[0]`.. keep the survivors (the decode stage). The budget of the prefill stage is adaptive: the tables' kept counts are measured."""
 
     layer_setting = "llm_layers"
 
@@ -235,9 +235,7 @@ class MustDropPruner(MeasuredLLMStage, ClipPruner):
         self.window = window
         self.threshold = check_real("threshold", threshold, -1.0, 1.0)
         layers = tuple(llm_layers or ())
-        if any(isinstance(x, bool) or not isinstance(x, int) or x < 0 for x in layers) or list(layers) != sorted(
-            set(layers)
-        ):
+        if not ascending_layers(layers):
             raise ValueError(
                 f"llm_layers must be ascending distinct ints >= 0 (or empty: no prefill stage), got {llm_layers!r}"
             )

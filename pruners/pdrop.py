@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from torch import Tensor
 
-from ._common import check_k
+from ._common import ascending_layers, check_k
 from .base import LLMPruner
 from .fastv import fastv_scores, fastv_select
 from .registry import register_pruner
@@ -54,8 +54,7 @@ class PDropPruner(LLMPruner):
     ):
         super().__init__(**kwargs)
         layers = tuple(layers)
-        valid = all(not isinstance(x, bool) and isinstance(x, int) and x >= 0 for x in layers)
-        if not layers or not valid or list(layers) != sorted(set(layers)):
+        if not layers or not ascending_layers(layers):
             raise ValueError(
                 f"layers must be ascending decoder layer indices >= 0 (upstream {list(PRUNE_LAYERS)}), got {layers}"
             )

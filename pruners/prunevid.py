@@ -280,9 +280,8 @@ class PruneVidPruner(MeasuredLLMStage, ClipPruner):
     DPC-KNN keeps `k`. Density noise is zero.
     In the LLM (after `llm_layer`: upstream's `selected_layer` 10 in `conf/pruner/prunevid.yaml`; None: off):
     `prunevid_llm_select` with `alpha` on that layer's unmasked pre-RoPE attention of the text after the
-    visual tokens, the pre-LLM stage's
-    segments mapping the LLM's visual tokens (ascending flat order) to upstream's layout; the layer's output
-    and the cache entries of layers 0..`llm_layer` keep the selected tokens, at their positions (upstream)."""
+    visual tokens, the pre-LLM stage's segments mapping the LLM's visual tokens (ascending flat order) to
+    upstream's layout; the layer's output and the cache entries of layers 0..`llm_layer` keep the selected tokens, at their positions (upstream)."""
 
     layer_setting = "llm_layer"
 

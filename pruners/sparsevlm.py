@@ -11,7 +11,7 @@ import math
 import torch
 from torch import Tensor
 
-from ._common import check_k, check_tensor, compute_dtype, gather_tokens, topk_lowest_index
+from ._common import ascending_layers, check_k, check_tensor, compute_dtype, gather_tokens, topk_lowest_index
 from .base import LLMPruner
 from .registry import register_pruner
 from .types import LLMPrune
@@ -174,11 +174,7 @@ class SparseVLMPruner(LLMPruner):
         super().__init__(**kwargs)
         self.recycle, self.renumber_positions = bool(recycle), bool(renumber)
         layers = tuple(layers)
-        if (
-            not 1 <= len(layers) <= len(PRUNE_LAYERS)
-            or any(not isinstance(x, int) or x < 0 for x in layers)
-            or list(layers) != sorted(set(layers))
-        ):
+        if not 1 <= len(layers) <= len(PRUNE_LAYERS) or not ascending_layers(layers):
             raise ValueError(
                 f"layers must be 1 to {len(PRUNE_LAYERS)} ascending decoder layer indices >= 0 "
                 f"(upstream {list(PRUNE_LAYERS)}), got {layers}"
